@@ -1,0 +1,295 @@
+"""Configuration: frozen pydantic models, one per component, loaded once and passed in explicitly.
+
+Unknown keys are rejected. ``load_config`` reports every problem at once with its TOML path, the
+bad value and the reason (``ConfigError``), and applies ``SIDESTEP_<SECTION>__<KEY>`` environment
+overrides (nested sections join with ``__``, e.g. ``SIDESTEP_VISION__DETECT__K_SIGMA=4``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from service.errors import ConfigError
+
+ENV_PREFIX = "SIDESTEP_"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+
+# --- vision -------------------------------------------------------------------------------------
+
+
+class PrefilterConfig(_Section):
+    """Spatio-temporal Gaussian smoothing before the flow."""
+
+    sigma_px: float = Field(1.0, ge=0.0, le=10.0)
+    temporal_alpha: float = Field(0.0, ge=0.0, lt=1.0)  # recursive weight of the previous frame
+    pyramid_level: int = Field(1, ge=0, le=3)  # work on the frame reduced 2**level times
+
+
+class FlowConfig(_Section):
+    """Block-matching optical flow (the paper's combined method)."""
+
+    block_px: int = Field(8, gt=0, le=64)  # block side at the working resolution
+    levels: int = Field(3, ge=1, le=5)  # pyramid levels of the coarse-to-fine search
+    coarse_radius_px: int = Field(2, ge=1, le=8)  # exhaustive radius at the coarsest level
+    refine_radius_px: int = Field(1, ge=1, le=3)  # local refinement radius at finer levels
+    refine_iterations: int = Field(1, ge=1, le=4)  # local refinement steps at the finest level
+    subpixel: Literal["parabola", "equiangular", "gradient", "none"] = "gradient"  # SAD minimum
+    max_flow_px: int = Field(24, ge=2, le=128)  # largest vector searched, working-image px
+    texture_floor: float = Field(1.0, gt=0.0)  # sqrt(min eigenvalue) of grad tensor: weight 1/2
+    distinct_floor: float = Field(0.5, gt=0.0)  # SAD rise around the minimum that weighs 1/2
+
+
+class EgoMotionConfig(_Section):
+    """Robust fit of the camera's own motion to the weighted block field."""
+
+    model: Literal["affine", "homography"] = "homography"
+    iterations: int = Field(4, ge=1, le=50)  # IRLS iterations
+    huber_px: float = Field(0.5, gt=0.0)  # Huber threshold on the residual
+    min_support: float = Field(0.15, gt=0.0, le=1.0)  # min fraction of blocks with weight
+    min_weight: float = Field(0.2, ge=0.0, le=1.0)  # block weight that counts as trustworthy
+
+
+class DetectConfig(_Section):
+    """Threshold T_V = |mu| + K sigma on residual speed (paper eq. 4) and clustering."""
+
+    k_sigma: float = Field(4.0, gt=0.0)
+    ma_alpha: float = Field(0.05, gt=0.0, le=1.0)  # moving-average weight of mu and sigma
+    min_speed_px_per_frame: float = Field(0.8, ge=0.0)  # floor under T_V
+    min_weight: float = Field(0.1, ge=0.0, le=1.0)  # blocks below this weight never detect
+    max_area_fraction: float = Field(0.25, gt=0.0, le=1.0)  # larger blobs are a bad ego fit
+
+
+class TrackConfig(_Section):
+    """Association, confirmation (m of n) and ending of tracks."""
+
+    gate_px: float = Field(40.0, gt=0.0)
+    confirm_hits: int = Field(3, ge=1)  # m
+    confirm_window: int = Field(5, ge=1)  # n
+    max_misses: int = Field(5, ge=1)
+    growth_alpha: float = Field(0.3, gt=0.0, le=1.0)  # smoothing of the size growth rate
+
+    @model_validator(mode="after")
+    def _m_of_n(self) -> TrackConfig:
+        if self.confirm_hits > self.confirm_window:
+            raise ValueError("confirm_hits must not exceed confirm_window (m of n)")
+        return self
+
+
+class VisionConfig(_Section):
+    prefilter: PrefilterConfig = PrefilterConfig()
+    flow: FlowConfig = FlowConfig()
+    egomotion: EgoMotionConfig = EgoMotionConfig()
+    detect: DetectConfig = DetectConfig()
+    track: TrackConfig = TrackConfig()
+
+
+# --- camera -------------------------------------------------------------------------------------
+
+
+class CameraConfig(_Section):
+    """Where frames come from and the camera model (intrinsics and mounting)."""
+
+    source: str = "synthetic"  # "synthetic", V4L2 index or /dev/videoN, file, URL, GStreamer
+    width: int = Field(640, gt=0)
+    height: int = Field(480, gt=0)
+    fps: float = Field(30.0, gt=0.0)
+    fourcc: str | None = None  # e.g. "MJPG" for V4L2
+    loop: bool = False  # video files: start again at the end
+    pace: bool = True  # video files: deliver at their own fps (False: as fast as possible)
+    hfov_deg: float = Field(70.0, gt=1.0, lt=179.0)
+    fx: float | None = Field(None, gt=0.0)  # fx/fy/cx/cy override hfov_deg when all are set
+    fy: float | None = Field(None, gt=0.0)
+    cx: float | None = None
+    cy: float | None = None
+    mount_pitch_deg: float = Field(0.0, ge=-90.0, le=90.0)  # up-positive, relative to the body
+    mount_yaw_deg: float = Field(0.0, ge=-180.0, le=180.0)
+    reconnect_initial_s: float = Field(0.5, gt=0.0)
+    reconnect_max_s: float = Field(10.0, gt=0.0)
+    frame_timeout_s: float = Field(1.0, gt=0.0)  # no frame for this long: camera lost
+
+    @model_validator(mode="after")
+    def _intrinsics_all_or_none(self) -> CameraConfig:
+        given = [v is not None for v in (self.fx, self.fy, self.cx, self.cy)]
+        if any(given) and not all(given):
+            raise ValueError("fx, fy, cx and cy must be given together (or none: hfov_deg)")
+        return self
+
+
+# --- vehicle ------------------------------------------------------------------------------------
+
+
+class VehicleConfig(_Section):
+    """The autopilot link (MAVSDK) and what we may command."""
+
+    url: str = "udpin://127.0.0.1:14540"  # "none" for no vehicle
+    connect_timeout_s: float = Field(30.0, gt=0.0)
+    command_timeout_s: float = Field(3.0, gt=0.0)
+    mode_confirm_timeout_s: float = Field(3.0, gt=0.0)  # confirm every mode change from telemetry
+    setpoint_rate_hz: float = Field(20.0, ge=10.0, le=100.0)
+    telemetry_rate_hz: float = Field(20.0, gt=0.0)
+    link_timeout_s: float = Field(2.0, gt=0.0)
+    set_loss_action_hold: bool = False  # set COM_OBL_RC_ACT=5 (Hold) at start-up if it is not
+    statustext: bool = True  # tell the ground station what sidestep did
+    # A velocity setpoint not re-issued within this is stale: streaming stops and we command HOLD.
+    setpoint_timeout_s: float = Field(0.3, gt=0.0, le=2.0)
+    # Wait this long for telemetry to show a requested mode before sending the request again;
+    # above PX4's 1 Hz HEARTBEAT, which is where MAVSDK reads the flight mode from.
+    mode_retry_interval_s: float = Field(1.2, gt=0.0)
+    # The autopilot's MAVLink system id; None: the first system with an autopilot component.
+    autopilot_system_id: int | None = Field(None, ge=1, le=255)
+
+
+# --- decision -----------------------------------------------------------------------------------
+
+
+class ThreatConfig(_Section):
+    """When a confirmed track threatens the flight path."""
+
+    corridor_deg: float = Field(12.0, gt=0.0, le=60.0)  # half-angle of the potential path
+    caution_deg: float = Field(25.0, gt=0.0, le=90.0)
+    max_los_rate_deg_s: float = Field(3.0, gt=0.0)  # small line-of-sight rate = collision course
+    min_growth_per_s: float = Field(0.05, ge=0.0)  # looming needed to call it approaching
+    avoid_ttc_s: float = Field(6.0, gt=0.0)
+    stop_ttc_s: float = Field(2.5, gt=0.0)
+    confirm_frames: int = Field(3, ge=1)
+    min_path_speed_m_s: float = Field(0.5, ge=0.0)  # slower: hovering, the path is the heading
+    los_rate_alpha: float = Field(0.5, gt=0.0, le=1.0)  # smoothing of the line-of-sight rate
+
+
+class DecisionConfig(_Section):
+    """The avoid / hold-until-clear / resume state machine and its bounds."""
+
+    allowed_modes: tuple[str, ...] = ("MISSION", "HOLD", "POSCTL", "OFFBOARD")
+    action: Literal["avoid", "hold", "reroute"] = "avoid"
+    max_speed_m_s: float = Field(3.0, gt=0.0, le=15.0)
+    max_avoid_s: float = Field(6.0, gt=0.0)
+    clear_s: float = Field(2.0, gt=0.0)  # T_clear: path clear this long before resuming
+    min_altitude_m: float = Field(5.0, ge=0.0)  # no vertical escape below this
+    max_retriggers: int = Field(2, ge=0)  # per track, then hold for the operator
+    perception_timeout_s: float = Field(0.5, gt=0.0)
+    reroute_offset_m: float = Field(15.0, gt=0.0)
+    rtl_on_operator_hold_s: float | None = Field(None, gt=0.0)  # RTL failsafe, off by default
+    safety_radius_m: float = Field(5.0, gt=0.0)
+    mode_change_lag_s: float = Field(1.5, gt=0.0)  # telemetry may show the old mode this long
+    telemetry_timeout_s: float = Field(2.0, gt=0.0)  # older telemetry: link lost
+    ego_invalid_timeout_s: float = Field(1.0, gt=0.0)  # ego-motion invalid this long: blind
+    resume_confirm_s: float = Field(3.0, gt=0.0)  # telemetry must show the resumed mode within
+    resume_retries: int = Field(2, ge=0)  # then hold for the operator
+
+
+# --- service ------------------------------------------------------------------------------------
+
+
+class HealthConfig(_Section):
+    """The read-only HTTP endpoint."""
+
+    host: str = "127.0.0.1"
+    port: int = Field(8080, ge=0, le=65535)
+    debug_frames: bool = False  # /debug/frame.jpg and /debug/stream
+    frame_budget_s: float = Field(1.0, gt=0.0)  # /readyz: a frame within this
+    lag_budget_s: float = Field(0.2, gt=0.0)  # /readyz: capture-to-decision within this
+    heartbeat_budget_s: float = Field(2.0, gt=0.0)  # /healthz: every stage beat within this
+
+
+class LoggingConfig(_Section):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    format: Literal["auto", "json", "console"] = "auto"  # auto: console on a TTY, JSON otherwise
+
+
+class RecorderConfig(_Section):
+    enabled: bool = False
+    directory: str = "/var/lib/sidestep/recordings"
+    max_bytes: int = Field(50_000_000, gt=0)
+    keep_files: int = Field(10, ge=1)
+    video: bool = False
+
+
+class Config(_Section):
+    vision: VisionConfig = VisionConfig()
+    camera: CameraConfig = CameraConfig()
+    vehicle: VehicleConfig = VehicleConfig()
+    threat: ThreatConfig = ThreatConfig()
+    decision: DecisionConfig = DecisionConfig()
+    health: HealthConfig = HealthConfig()
+    logging: LoggingConfig = LoggingConfig()
+    recorder: RecorderConfig = RecorderConfig()
+
+    def digest(self) -> str:
+        """A short stable hash of the effective configuration, for /status and logs."""
+        text = json.dumps(self.model_dump(mode="json"), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _env_overrides(environ: Mapping[str, str]) -> dict[str, Any]:
+    """``SIDESTEP_A__B__C=value`` -> ``{"a": {"b": {"c": value}}}``; values parse as TOML."""
+    tree: dict[str, Any] = {}
+    for name, raw in environ.items():
+        if not name.startswith(ENV_PREFIX) or "__" not in name:
+            continue
+        keys = name[len(ENV_PREFIX) :].lower().split("__")
+        try:
+            value: Any = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw  # a bare string
+        node = tree
+        for key in keys[:-1]:
+            node = node.setdefault(key, {})
+        node[keys[-1]] = value
+    return tree
+
+
+def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def config_from_mapping(data: Mapping[str, Any], source: str = "<config>") -> Config:
+    """Validate a parsed TOML mapping; every problem is reported at once."""
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            path = ".".join(str(p) for p in err["loc"]) or "<root>"
+            reason = err["msg"]
+            if err["type"] == "extra_forbidden":
+                reason = "unknown key"
+            problems.append((path, err.get("input"), reason))
+        raise ConfigError(source, problems) from None
+
+
+def load_config(
+    path: str | Path | None, environ: Mapping[str, str] | None = None
+) -> Config:
+    """Load ``path`` (None: the built-in defaults), apply environment overrides, validate."""
+    data: dict[str, Any] = {}
+    source = "<defaults>"
+    if path is not None:
+        source = str(path)
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(source, [("<file>", source, exc.strerror or str(exc))]) from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(source, [("<toml>", None, f"not valid TOML: {exc}")]) from None
+    overrides = _env_overrides(os.environ if environ is None else environ)
+    return config_from_mapping(_merge(data, overrides), source)

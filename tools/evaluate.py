@@ -1,0 +1,466 @@
+"""Detection performance of the full vision pipeline on ground truth.
+
+    python -m tools.evaluate [--json] [--plot DIR] [--suite synthetic|real] [--sequences N]
+
+Synthetic suite (service.sim.suite): frame-level detection probability for objects of >= 4 px
+from their 5th visible frame, per-object detection rate (detected in at least half of its
+counted frames), false alarms per frame, pipeline ms/frame and FPS on one thread, broken down by
+ego-motion. Real suite (../shared/data/svanstrom_visible): the same on real clips, counting a
+labelled target only in frames where it moves at least 1 px/frame relative to the background,
+as estimated from the frames by OpenCV's DIS flow (not by our detector).
+
+Reported objects are confirmed tracks detected in the frame. A reported object matches a truth
+box when their boxes overlap after growing the truth box by ``MATCH_MARGIN_PX``; any reported
+object that matches no truth is a false alarm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from service.config import Config, DetectConfig, VisionConfig, load_config
+from service.messages import FlowField, Tracks
+from service.vision.pipeline import FlowEstimator, Perceiver
+
+MATCH_MARGIN_PX = 8
+MIN_SIZE_PX = 4.0
+FROM_VISIBLE_FRAME = 5  # count an object from its 5th visible frame
+MIN_RELATIVE_PX_PER_FRAME = 1.0
+DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+REAL_DIR = DATA_DIR / "svanstrom_visible"
+K_SWEEP = (2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
+
+Box = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class TruthObject:
+    """One labelled object in one frame, and whether it counts for detection probability."""
+
+    object_id: str
+    bbox: Box
+    counted: bool
+
+
+@dataclass(frozen=True, slots=True)
+class EvalFrame:
+    image: NDArray[np.uint8]
+    truths: tuple[TruthObject, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class EvalSequence:
+    name: str
+    group: str  # ego-motion (synthetic) or target class (real)
+    fps: float
+    frames: Iterable[EvalFrame]
+
+
+@dataclass
+class Tally:
+    """Counts for one group of sequences."""
+
+    frames: int = 0
+    counted: int = 0
+    detected: int = 0
+    false_alarms: int = 0
+    per_object: dict[str, list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
+
+    def add(self, other: Tally) -> None:
+        self.frames += other.frames
+        self.counted += other.counted
+        self.detected += other.detected
+        self.false_alarms += other.false_alarms
+        for key, (n, d) in other.per_object.items():
+            self.per_object[key][0] += n
+            self.per_object[key][1] += d
+
+    def summary(self) -> dict[str, Any]:
+        objects = [d / n for n, d in self.per_object.values() if n > 0]
+        return {
+            "pd_frame": self.detected / self.counted if self.counted else None,
+            "pd_object": sum(r >= 0.5 for r in objects) / len(objects) if objects else None,
+            "fa_per_frame": self.false_alarms / self.frames if self.frames else 0.0,
+            "frames": self.frames,
+            "counted": self.counted,
+            "objects": len(objects),
+            "false_alarms": self.false_alarms,
+        }
+
+
+def _overlaps(a: Box, b: Box, margin: float) -> bool:
+    ax, ay, aw, ah = a
+    bx, by, bw, bh = b
+    return (
+        ax < bx + bw + margin
+        and bx - margin < ax + aw
+        and ay < by + bh + margin
+        and by - margin < ay + ah
+    )
+
+
+def reported_boxes(tracks: Tracks) -> list[Box]:
+    """Boxes of confirmed tracks detected in this frame: what the service would act on."""
+    return [
+        tuple(float(v) for v in t.last_detection.bbox_px)  # type: ignore[misc]
+        for t in tracks.tracks
+        if t.confirmed and t.last_detection is not None
+    ]
+
+
+def score_frame(reported: Sequence[Box], truths: Sequence[TruthObject], tally: Tally) -> None:
+    tally.frames += 1
+    matched_reports: set[int] = set()
+    for truth in truths:
+        hits = [i for i, r in enumerate(reported) if _overlaps(r, truth.bbox, MATCH_MARGIN_PX)]
+        matched_reports.update(hits)
+        if truth.counted:
+            tally.counted += 1
+            entry = tally.per_object[truth.object_id]
+            entry[0] += 1
+            if hits:
+                tally.detected += 1
+                entry[1] += 1
+    tally.false_alarms += len(reported) - len(matched_reports)
+
+
+# --- suites -------------------------------------------------------------------------------------
+
+
+def synthetic_sequences(n: int, n_frames: int, width: int, height: int) -> list[EvalSequence]:
+    from service.sim.suite import render_sequence, suite_specs
+
+    def frames(spec: Any) -> Iterator[EvalFrame]:
+        visible: dict[int, int] = defaultdict(int)
+        for f in render_sequence(spec):
+            truths = []
+            for o in f.objects:
+                visible[o.id] += 1
+                counted = o.size_px >= MIN_SIZE_PX and visible[o.id] >= FROM_VISIBLE_FRAME
+                truths.append(TruthObject(f"{spec.seed}:{o.id}", tuple(map(float, o.bbox_px)),
+                                          counted))
+            yield EvalFrame(f.image, tuple(truths))
+
+    return [
+        EvalSequence(f"synthetic-{s.seed}-{s.ego_motion}-{s.scene}", s.ego_motion, s.fps, frames(s))
+        for s in suite_specs(n, n_frames=n_frames, width=width, height=height)
+    ]
+
+
+def _read_boxes(path: Path) -> dict[int, Box]:
+    boxes: dict[int, Box] = {}
+    with path.open(newline="") as fh:
+        for row in csv.DictReader(fh):
+            if row["present"].strip() == "1":
+                # MATLAB's 1-based pixel coordinates -> 0-based.
+                x, y = float(row["x"]) - 1.0, float(row["y"]) - 1.0
+                boxes[int(row["frame"])] = (x, y, float(row["w"]), float(row["h"]))
+    return boxes
+
+
+def relative_motion(prev: NDArray[np.uint8], cur: NDArray[np.uint8], box: Box) -> float:
+    """Speed (px/frame) of the labelled box's content relative to the background.
+
+    From DIS optical flow (OpenCV, medium preset): the median flow inside the box minus the
+    median flow of the rest of the frame. Independent of our detector by construction.
+    """
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    flow = dis.calc(prev, cur, None)
+    h, w = cur.shape
+    x, y, bw, bh = box
+    x0, y0 = max(int(x + 0.2 * bw), 0), max(int(y + 0.2 * bh), 0)
+    x1, y1 = min(int(x + 0.8 * bw) + 1, w), min(int(y + 0.8 * bh) + 1, h)
+    if x1 <= x0 or y1 <= y0:
+        return 0.0
+    inside = np.zeros((h, w), bool)
+    inside[y0:y1, x0:x1] = True
+    outside = np.ones((h, w), bool)
+    outside[max(int(y) - 8, 0) : int(y + bh) + 8, max(int(x) - 8, 0) : int(x + bw) + 8] = False
+    target = np.median(flow[inside], axis=0)
+    background = np.median(flow[outside], axis=0)
+    return float(np.hypot(*(target - background)))
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "sidestep" / "evaluate"
+
+
+def target_motion(clip: Path, boxes: dict[int, Box]) -> dict[int, float]:
+    """Relative motion of the labelled target in every labelled frame (0 for the first)."""
+    cap = cv2.VideoCapture(str(clip))
+    out: dict[int, float] = {}
+    prev: NDArray[np.uint8] | None = None
+    index = 0
+    try:
+        while True:
+            ok, image = cap.read()
+            if not ok:
+                break
+            gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+            box = boxes.get(index)
+            if box is not None and prev is not None:
+                out[index] = relative_motion(prev, gray, box)
+            prev = gray
+            index += 1
+    finally:
+        cap.release()
+    return out
+
+
+def _cached_motion(clip: Path, boxes: dict[int, Box]) -> dict[int, float]:
+    """target_motion, cached per clip (DIS medium over every frame takes a while)."""
+    stat = clip.stat()
+    path = _cache_dir() / f"{clip.stem}-{stat.st_size}-{int(stat.st_mtime)}.json"
+    try:
+        return {int(k): float(v) for k, v in json.loads(path.read_text()).items()}
+    except (OSError, ValueError):
+        pass
+    motion = target_motion(clip, boxes)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(motion))
+    except OSError:
+        pass  # a read-only home: recompute next time
+    return motion
+
+
+def real_sequences(data_dir: Path = REAL_DIR) -> list[EvalSequence]:
+    clips = sorted(data_dir.glob("*.mp4"))
+
+    def frames(clip: Path, boxes: dict[int, Box]) -> Iterator[EvalFrame]:
+        motion = _cached_motion(clip, boxes)
+        cap = cv2.VideoCapture(str(clip))
+        index = 0
+        try:
+            while True:
+                ok, image = cap.read()
+                if not ok:
+                    break
+                truths: tuple[TruthObject, ...] = ()
+                box = boxes.get(index)
+                if box is not None:
+                    counted = motion.get(index, 0.0) >= MIN_RELATIVE_PX_PER_FRAME
+                    truths = (TruthObject(f"{clip.stem}:target", box, counted),)
+                yield EvalFrame(image, truths)
+                index += 1
+        finally:
+            cap.release()
+
+    out = []
+    for clip in clips:
+        label = clip.with_name(clip.stem + "_boxes.csv")
+        if label.exists():
+            cls = clip.stem.split("_")[1]
+            out.append(EvalSequence(clip.stem, cls, 30.0, frames(clip, _read_boxes(label))))
+    return out
+
+
+# --- running ------------------------------------------------------------------------------------
+
+
+@dataclass
+class SequenceResult:
+    name: str
+    group: str
+    flows: list[FlowField]
+    truths: list[tuple[TruthObject, ...]]
+    flow_s: float
+    perceive_s: float
+    samples: list[tuple[NDArray[np.uint8], Tracks, tuple[TruthObject, ...]]]
+
+
+def run_sequence(seq: EvalSequence, vision: VisionConfig, keep_samples: int = 0) -> SequenceResult:
+    """Run flow and perception over a sequence, keeping the flow fields for the K sweep."""
+    flow_est = FlowEstimator(vision)
+    perceiver = Perceiver(vision, seq.fps)
+    flows: list[FlowField] = []
+    truths: list[tuple[TruthObject, ...]] = []
+    samples = []
+    flow_s = perceive_s = 0.0
+    for i, frame in enumerate(seq.frames):
+        t0 = time.perf_counter()
+        fl = flow_est.step(frame.image, i, i / seq.fps)
+        t1 = time.perf_counter()
+        result = perceiver.step(fl)
+        t2 = time.perf_counter()
+        flow_s += t1 - t0
+        perceive_s += t2 - t1
+        flows.append(fl)
+        truths.append(frame.truths)
+        if keep_samples and len(samples) < keep_samples and i % 30 == 29:
+            samples.append((frame.image, result.tracks, frame.truths))
+    return SequenceResult(seq.name, seq.group, flows, truths, flow_s, perceive_s, samples)
+
+
+def score(result: SequenceResult, vision: VisionConfig, fps: float) -> Tally:
+    """Perception over the stored flow fields with this configuration (the K sweep reruns it)."""
+    perceiver = Perceiver(vision, fps)
+    tally = Tally()
+    for fl, truths in zip(result.flows, result.truths, strict=True):
+        score_frame(reported_boxes(perceiver.step(fl).tracks), truths, tally)
+    return tally
+
+
+def with_k(vision: VisionConfig, k: float) -> VisionConfig:
+    detect = DetectConfig(**{**vision.detect.model_dump(), "k_sigma": k})
+    return vision.model_copy(update={"detect": detect})
+
+
+def evaluate(
+    sequences: Sequence[EvalSequence],
+    cfg: Config,
+    *,
+    sweep: Sequence[float] = (),
+    keep_samples: int = 0,
+    progress: bool = False,
+) -> dict[str, Any]:
+    groups: dict[str, Tally] = defaultdict(Tally)
+    total = Tally()
+    roc: dict[float, Tally] = defaultdict(Tally)
+    frames = 0
+    flow_s = perceive_s = 0.0
+    samples = []
+    for seq in tqdm(sequences, desc="sequences", disable=not progress, file=sys.stderr):
+        res = run_sequence(seq, cfg.vision, keep_samples)
+        tally = score(res, cfg.vision, seq.fps)
+        groups[res.group].add(tally)
+        total.add(tally)
+        for k in sweep:
+            roc[k].add(score(res, with_k(cfg.vision, k), seq.fps))
+        frames += len(res.flows)
+        flow_s += res.flow_s
+        perceive_s += res.perceive_s
+        samples += [(res.name, *s) for s in res.samples]
+    ms = 1000.0 * (flow_s + perceive_s) / max(frames, 1)
+    out = total.summary()
+    out.update(
+        {
+            "ms_per_frame": ms,
+            "fps": 1000.0 / ms if ms > 0 else None,
+            "flow_ms_per_frame": 1000.0 * flow_s / max(frames, 1),
+            "perceive_ms_per_frame": 1000.0 * perceive_s / max(frames, 1),
+            "sequences": len(sequences),
+            "by_motion": {g: t.summary() for g, t in sorted(groups.items())},
+        }
+    )
+    if sweep:
+        out["roc"] = [{"k_sigma": k, **roc[k].summary()} for k in sweep]
+    out["_samples"] = samples
+    return out
+
+
+# --- output -------------------------------------------------------------------------------------
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4f}"
+    return str(v)
+
+
+def print_table(name: str, res: dict[str, Any], group_label: str) -> None:
+    print(f"\n{name}: {res['sequences']} sequences, {res['frames']} frames")
+    print(f"  pipeline {res['ms_per_frame']:.2f} ms/frame ({res['fps']:.0f} FPS, one thread; "
+          f"flow {res['flow_ms_per_frame']:.2f}, perception {res['perceive_ms_per_frame']:.2f})")
+    cols = ("pd_frame", "pd_object", "fa_per_frame", "counted", "objects", "false_alarms", "frames")
+    print(f"  {group_label:<12}" + "".join(f"{c:>14}" for c in cols))
+    rows = [*res["by_motion"].items(), ("ALL", res)]
+    for g, r in rows:
+        print(f"  {g:<12}" + "".join(f"{_fmt(r[c]):>14}" for c in cols))
+
+
+def write_plots(res: dict[str, Any], out_dir: Path, title: str) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from service.annotate import annotate
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    if "roc" in res:
+        fig, ax = plt.subplots(figsize=(6, 4.5), dpi=120)
+        fa = [max(r["fa_per_frame"], 1e-5) for r in res["roc"]]
+        pd = [r["pd_frame"] or 0.0 for r in res["roc"]]
+        ax.semilogx(fa, pd, "o-")
+        for r, x, y in zip(res["roc"], fa, pd, strict=True):
+            ax.annotate(f"K={r['k_sigma']:g}", (x, y), textcoords="offset points", xytext=(4, -10))
+        ax.set_xlabel("false alarms per frame")
+        ax.set_ylabel("frame-level detection probability")
+        ax.set_title(f"{title}: sweep of K in T_V = |mu| + K sigma")
+        ax.grid(True, which="both", alpha=0.3)
+        path = out_dir / f"roc_{title}.png"
+        fig.tight_layout()
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+    for i, (name, image, tracks, truths) in enumerate(res["_samples"][:12]):
+        view = annotate(image, tracks, state=name)
+        for t in truths:  # truth boxes thin and yellow, so the red ones are ours
+            x, y, w, h = (int(round(v)) for v in t.bbox)
+            cv2.rectangle(view, (x, y), (x + w, y + h), (0, 255, 255), 1)
+        path = out_dir / f"sample_{title}_{i:02d}.png"
+        cv2.imwrite(str(path), view)
+        written.append(path)
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tools.evaluate", description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", choices=("synthetic", "real"), default="synthetic")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.add_argument("--plot", type=Path, default=None, help="write ROC and sample PNGs here")
+    parser.add_argument("--config", type=Path, default=None)
+    parser.add_argument("--sequences", type=int, default=24, help="synthetic sequences (>= 24)")
+    parser.add_argument("--frames", type=int, default=120, help="frames per synthetic sequence")
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--data", type=Path, default=REAL_DIR, help="folder of the real clips")
+    args = parser.parse_args(argv)
+    cv2.setNumThreads(1)
+    try:
+        cfg = load_config(args.config)
+    except ValueError as exc:
+        print(exc, file=sys.stderr)
+        return 78
+    if args.suite == "real":
+        if not args.data.is_dir():
+            print(f"{args.data}: no real clips here (see ../shared/data/README.md)", file=sys.stderr)
+            return 66
+        sequences = real_sequences(args.data)
+    else:
+        sequences = synthetic_sequences(args.sequences, args.frames, args.width, args.height)
+    res = evaluate(sequences, cfg, sweep=K_SWEEP if args.plot else (),
+                   keep_samples=2 if args.plot else 0, progress=sys.stderr.isatty())
+    if args.plot:
+        for p in write_plots(res, args.plot, args.suite):
+            print(f"wrote {p}", file=sys.stderr)
+    res.pop("_samples")
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print_table(f"{args.suite} suite", res, "ego-motion" if args.suite == "synthetic" else "class")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
