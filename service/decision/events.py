@@ -106,7 +106,3 @@ EDGE_EVENTS: tuple[Event, ...] = tuple(e for e, spec in EVENTS.items() if spec.e
 def by_priority(events: Iterable[Event]) -> tuple[Event, ...]:
     """``events`` from the highest priority to the lowest."""
     return tuple(sorted(events, key=lambda e: EVENTS[e].priority, reverse=True))
-
-
-def effect_of(event: Event) -> Effect:
-    return EVENTS[event].effect

@@ -42,8 +42,13 @@ def _f32(a: object) -> F32:
 
 
 def _at_least(a: F32, v: float) -> F32:
-    """max(a, v); cv2.max is 3x numpy's on images, but takes tiny arrays for scalars."""
-    return _f32(cv2.max(a, v)) if a.ndim == 2 else np.maximum(a, np.float32(v))
+    """max(a, v): cv2.max is 3x numpy's on images, but mistakes tiny arrays for scalars."""
+    return _f32(cv2.max(a, v)) if a.ndim == 2 and a.size > 16 else np.maximum(a, np.float32(v))
+
+
+def _at_most(a: F32, v: float) -> F32:
+    """min(a, v), as `_at_least`."""
+    return _f32(cv2.min(a, v)) if a.ndim == 2 and a.size > 16 else np.minimum(a, np.float32(v))
 
 
 @dataclass(frozen=True, slots=True)
@@ -708,7 +713,7 @@ class World:
         h = _altitude_m(pose)
         dd = _at_least(d_down, 1e-7)
         # beyond 12 visibility lengths the ground is invisible; clipping keeps precision
-        t = _f32(cv2.min(np.float32(h) / dd, 12.0 * self.visibility_m))  # 3x np.minimum
+        t = _at_most(np.float32(h) / dd, 12.0 * self.visibility_m)
         trans = _f32(cv2.exp(t * norm * np.float32(-1.0 / self.visibility_m)))
         size = np.float32(_GROUND_TEX_PX)
         inv_size = np.float32(1.0 / _GROUND_TEX_PX)
@@ -734,7 +739,7 @@ class World:
         lod -= np.float32(2.0) * log_dd
         lod *= np.float32(1.0 / math.log(2.0))
         detail = self._detail(u0, v0, lod)
-        lod -= _f32(cv2.min(log_norm - log_dd, 0.5 * math.log(2.0))) * np.float32(
+        lod -= _at_most(_f32(log_norm - log_dd), 0.5 * math.log(2.0)) * np.float32(
             1.0 / math.log(2.0)
         )
         np.clip(lod, np.float32(0.0), np.float32(self._n_levels - 1.001), out=lod)
@@ -751,15 +756,22 @@ class World:
         xa += base_x
         ya = v0 * s_a
         ya += p
-        s_a *= np.float32(0.5)
-        xb = u0 * s_a
-        xb += base_x
-        xb += np.float32(2.0) * p
-        yb = v0 * s_a
-        yb += p
-        ga = _f32(cv2.remap(self._atlas, xa, ya, cv2.INTER_LINEAR))
-        gb = _f32(cv2.remap(self._atlas, xb, yb, cv2.INTER_LINEAR))
-        ground = _f32(cv2.blendLinear(ga, gb, _f32(np.float32(1.0) - frac), frac))
+        ground = _f32(cv2.remap(self._atlas, xa, ya, cv2.INTER_LINEAR))
+        # the next level is only needed where the blend uses it: a low camera sees much
+        # of the ground magnified (level 0 alone)
+        rows = np.flatnonzero(frac.max(axis=1) > 0)
+        if len(rows):
+            b0, b1 = int(rows[0]), int(rows[-1]) + 1
+            s_b = s_a[b0:b1] * np.float32(0.5)
+            xb = u0[b0:b1] * s_b
+            xb += base_x[b0:b1]
+            xb += np.float32(2.0) * p
+            yb = v0[b0:b1] * s_b
+            yb += p
+            gb = _f32(cv2.remap(self._atlas, xb, yb, cv2.INTER_LINEAR))
+            f = frac[b0:b1]
+            band = ground[b0:b1]
+            cv2.blendLinear(band.copy(), gb, _f32(np.float32(1.0) - f), f, dst=band)
         if detail is not None:
             j0, j1, gain = detail
             ground[j0:j1] *= gain[..., None]
