@@ -18,8 +18,10 @@ MAVSDK facts this module relies on (read from the mavsdk 4.1 sources):
   ``offboard.stop()`` (which stops that re-send and then commands Hold), or until a HEARTBEAT
   shows a mode other than OFFBOARD more than 3 s after ``offboard.start()``. ``start()`` without a
   setpoint fails with NO_SETPOINT_SET. So leaving offboard always goes through ``stop()``.
-- The flight mode comes from the autopilot's HEARTBEAT (1 Hz on PX4): a mode change shows in
-  telemetry 50-1100 ms after PX4 switched, and a switch PX4 ACKed may still not happen.
+- The flight mode comes from the autopilot's HEARTBEAT (1 Hz on PX4; MAVSDK reports the mode
+  once per HEARTBEAT, changed or not): a mode change shows 50-1100 ms after PX4 switched, and a
+  switch PX4 ACKed may still not happen. So mode changes are confirmed by a HEARTBEAT that
+  arrived after the request, asked for at once with MAV_CMD_REQUEST_MESSAGE(HEARTBEAT).
 - ``Mission`` progress is only reported for a mission this MAVSDK instance uploaded or
   downloaded; ``MissionRaw`` progress reports MISSION_CURRENT's raw sequence number for any
   mission, so ``Telemetry.mission_current`` is the MAVLink item sequence number.
