@@ -70,6 +70,8 @@ class SequenceSpec:
 
 @dataclass(frozen=True, slots=True)
 class SequenceFrame:
+    """One rendered frame with its ground truth and the camera pose it was rendered from."""
+
     index: int
     t_s: float  # seconds from the first frame
     image: NDArray[np.uint8]  # (H, W, 3) BGR
