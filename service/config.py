@@ -43,41 +43,64 @@ class FlowConfig(_Section):
     block_px: int = Field(8, gt=0, le=64)  # block side at the working resolution
     levels: int = Field(3, ge=1, le=5)  # pyramid levels of the coarse-to-fine search
     coarse_radius_px: int = Field(2, ge=1, le=8)  # exhaustive radius at the coarsest level
-    refine_radius_px: int = Field(1, ge=1, le=3)  # local refinement radius at finer levels
-    refine_iterations: int = Field(1, ge=1, le=4)  # local refinement steps at the finest level
+    refine_radius_px: int = Field(1, ge=1, le=3)  # diamond steps at the intermediate levels
+    # Finest level: Lucas-Kanade steps ("gradient"; the first from the integer match, then from
+    # bilinear warps) or diamond steps before the fit of the SAD minimum (the other methods).
+    refine_iterations: int = Field(2, ge=1, le=4)
     subpixel: Literal["parabola", "equiangular", "gradient", "none"] = "gradient"  # SAD minimum
     max_flow_px: int = Field(24, ge=2, le=128)  # largest vector searched, working-image px
     texture_floor: float = Field(1.0, gt=0.0)  # sqrt(min eigenvalue) of grad tensor: weight 1/2
     distinct_floor: float = Field(0.5, gt=0.0)  # SAD rise around the minimum that weighs 1/2
+    # Blocks weighing less than this take their vector partly (all of it at weight 0) from
+    # their trusted neighbourhood; their weight stays as it was. 0 turns it off.
+    fill_below: float = Field(0.3, ge=0.0, le=1.0)
 
 
 class EgoMotionConfig(_Section):
     """Robust fit of the camera's own motion to the weighted block field."""
 
-    model: Literal["affine", "homography"] = "homography"
+    model: Literal["affine", "homography"] = "homography"  # the richest model fitted
     iterations: int = Field(4, ge=1, le=50)  # IRLS iterations
     huber_px: float = Field(0.5, gt=0.0)  # Huber threshold on the residual
-    min_support: float = Field(0.15, gt=0.0, le=1.0)  # min fraction of blocks with weight
-    min_weight: float = Field(0.2, ge=0.0, le=1.0)  # block weight that counts as trustworthy
+    inlier_px: float = Field(1.5, gt=0.0)  # a block agrees with a model within this residual
+    min_support: float = Field(0.02, gt=0.0, le=1.0)  # min fraction of blocks that agree
+    min_inlier_fraction: float = Field(0.5, gt=0.0, le=1.0)  # of the trusted weight that agrees
+    min_weight: float = Field(0.1, ge=0.0, le=1.0)  # block weight that counts as trustworthy
+    hold_frames: int = Field(3, ge=0)  # invalid fit: detect with the last valid motion this long
 
 
 class DetectConfig(_Section):
-    """Threshold T_V = |mu| + K sigma on residual speed (paper eq. 4) and clustering."""
+    """Threshold T_V = |mu| + K sigma on residual speed (paper eq. 4) and clustering.
+
+    The speed a block is tested with is its residual speed times ``min(weight / full_weight,
+    1)``: a poorly textured block's flow is that much less certain, so it must move that much
+    more to count.
+    """
 
     k_sigma: float = Field(4.0, gt=0.0)
     ma_alpha: float = Field(0.05, gt=0.0, le=1.0)  # moving-average weight of mu and sigma
+    stats_blocks: int = Field(64, ge=1)  # a frame with this many trusted blocks counts fully
+    prior_mu: float = Field(0.1, ge=0.0)  # px/frame: mu and sigma before any statistics
+    prior_sigma: float = Field(0.1, ge=0.0)
     min_speed_px_per_frame: float = Field(0.8, ge=0.0)  # floor under T_V
     min_weight: float = Field(0.1, ge=0.0, le=1.0)  # blocks below this weight never detect
+    full_weight: float = Field(0.4, gt=0.0, le=1.0)  # block weight whose speed counts in full
+    track_ratio: float = Field(0.6, gt=0.0, le=1.0)  # T_V is this much lower at a track
+    border_ratio: float = Field(2.0, ge=1.0)  # ... and this much higher on the outermost blocks
     max_area_fraction: float = Field(0.25, gt=0.0, le=1.0)  # larger blobs are a bad ego fit
 
 
 class TrackConfig(_Section):
     """Association, confirmation (m of n) and ending of tracks."""
 
-    gate_px: float = Field(40.0, gt=0.0)
+    gate_px: float = Field(24.0, gt=0.0)  # around the motion-compensated prediction
+    flow_gate_px: float = Field(8.0, gt=0.0)  # flow-implied origin vs the track: a consistent hit
+    flow_gate_ratio: float = Field(0.5, ge=0.0)  # ... plus this fraction of the residual speed
     confirm_hits: int = Field(3, ge=1)  # m
     confirm_window: int = Field(5, ge=1)  # n
     max_misses: int = Field(5, ge=1)
+    velocity_alpha: float = Field(0.5, gt=0.0, le=1.0)  # smoothing of the residual velocity
+    growth_frames: int = Field(15, ge=3, le=64)  # hits the size growth rate is fitted over
     growth_alpha: float = Field(0.3, gt=0.0, le=1.0)  # smoothing of the size growth rate
 
     @model_validator(mode="after")
@@ -118,6 +141,9 @@ class CameraConfig(_Section):
     reconnect_initial_s: float = Field(0.5, gt=0.0)
     reconnect_max_s: float = Field(10.0, gt=0.0)
     frame_timeout_s: float = Field(1.0, gt=0.0)  # no frame for this long: camera lost
+    synthetic_seed: int = Field(0, ge=0)  # source "synthetic": the rendered world's seed
+    # Source "synthetic": a scripted intruder crosses ahead every this many seconds (0: none).
+    synthetic_intruder_every_s: float = Field(20.0, ge=0.0)
 
     @model_validator(mode="after")
     def _intrinsics_all_or_none(self) -> CameraConfig:

@@ -682,11 +682,16 @@ class World:
         self._haze = _f32(np.array([222.0, 211.0, 200.0]) * rng.uniform(0.95, 1.03))
         ground = _ground_texture(rng, _GROUND_TEX_PX, self._texel_m)
         # four channels throughout: OpenCV's remap is about twice as fast on 4-channel
-        # float images as on 3-channel ones; the fourth channel is ignored
+        # images as on 3-channel ones; the fourth channel is ignored
         atlas, self._n_levels = _mip_atlas(ground)
-        self._atlas = _f32(cv2.cvtColor(atlas, cv2.COLOR_BGR2BGRA))
+        # 8-bit texels: a quarter of the memory traffic, which is what remap is bound by
+        self._atlas = np.asarray(
+            cv2.cvtColor(np.clip(atlas + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_BGR2BGRA)
+        )
         sky = _sky_texture(rng, _SKY_TEX_PX, cloud_cover, self._haze)
-        self._sky = _f32(cv2.cvtColor(sky, cv2.COLOR_BGR2BGRA))
+        self._sky = np.asarray(
+            cv2.cvtColor(np.clip(sky + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_BGR2BGRA)
+        )
         self._haze4 = _f32(np.append(self._haze, 1.0))
         grass = _tile_noise(rng, _DETAIL_TEX_PX, 2) + 0.7 * _tile_noise(rng, _DETAIL_TEX_PX, 6)
         self._detail_tex = _f32(np.clip(grass * np.float32(0.16), -0.45, 0.45))
@@ -756,7 +761,7 @@ class World:
         xa += base_x
         ya = v0 * s_a
         ya += p
-        ground = _f32(cv2.remap(self._atlas, xa, ya, cv2.INTER_LINEAR))
+        ground = cv2.remap(self._atlas, xa, ya, cv2.INTER_LINEAR).astype(np.float32)
         # the next level is only needed where the blend uses it: a low camera sees much
         # of the ground magnified (level 0 alone)
         rows = np.flatnonzero(frac.max(axis=1) > 0)
@@ -768,7 +773,7 @@ class World:
             xb += np.float32(2.0) * p
             yb = v0[b0:b1] * s_b
             yb += p
-            gb = _f32(cv2.remap(self._atlas, xb, yb, cv2.INTER_LINEAR))
+            gb = cv2.remap(self._atlas, xb, yb, cv2.INTER_LINEAR).astype(np.float32)
             f = frac[b0:b1]
             band = ground[b0:b1]
             cv2.blendLinear(band.copy(), gb, _f32(np.float32(1.0) - f), f, dst=band)
@@ -812,7 +817,8 @@ class World:
         my += off
         np.clip(mx, -lim, lim, out=mx)
         np.clip(my, -lim, lim, out=my)
-        cv2.remap(self._sky, mx, my, cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_REPLICATE)
+        sky = cv2.remap(self._sky, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        dst[:] = sky
         return dst
 
     def render_background(self, intr: Intrinsics, pose: CameraPose) -> F32:

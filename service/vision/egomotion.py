@@ -1,11 +1,16 @@
-"""The camera's own motion: a robust weighted least-squares fit to the block flow field.
+"""The camera's own motion: a robust weighted fit of a parametric model to the block flow field.
 
-The model maps a point of the current frame to where it was in the previous one: an affine map
-(6 parameters) or a homography (8), fitted by iteratively reweighted least squares with a Huber
-weight on each block's residual and the block's own weight. A pure rotation, a zoom about the
-focus of expansion, a pan and the flow of a planar ground under forward flight are all exactly a
-homography. On feature-poor frames (open sky) the blocks weigh little almost everywhere: then
-the fit says so (``valid`` False) instead of inventing motion.
+The model maps a point of the current frame to where it was in the previous one. The fit starts
+from the best of a few hypotheses (last frame's motion, the median translation and a handful of
+three-block affine samples, scored by how many blocks agree: the count, not the weight, so that
+one heavily textured object cannot outvote a faint background), then refines by iteratively
+reweighted least squares with a Huber weight on each block's residual, a cut-off for outliers
+(the objects we look for, parallax, mismatches) and the block's own weight. A pure rotation, a
+zoom about the focus of expansion, a pan and the flow of a planar ground under forward flight
+are all exactly a homography; where the agreeing blocks cover too little of the frame to fix a
+homography (a strip of ground under open sky) the fit falls back to an affine map, a similarity
+or a translation rather than extrapolate a perspective it cannot see. On feature-poor frames the
+fit says so (``valid`` False) instead of inventing motion.
 """
 
 from __future__ import annotations
@@ -20,21 +25,29 @@ F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
 
 IDENTITY = np.eye(3)
-_MIN_BLOCKS = 6  # below this many trustworthy blocks no model is determined with any margin
-_MAX_FIT_BLOCKS = 400
+_MIN_BLOCKS = 8  # agreeing blocks below which no model is determined with any margin
+_MAX_FIT_BLOCKS = 400  # a regular subsample keeps the spatial spread; 8 parameters need no more
+_HYPOTHESES = 24  # three-block affine samples tried
+_SEED = 20240611  # fixed: the fit is a pure function of its input
+# Spread (std of the agreeing blocks' positions along their narrower principal axis, in units
+# of half the frame diagonal) below which a model's extra parameters are not determined.
+_SPREAD_HOMOGRAPHY = 0.18
+_SPREAD_AFFINE = 0.08
+_SPREAD_SIMILARITY = 0.02
 
 
 def no_motion(model: str = "none") -> EgoMotion:
+    """Identity, not valid: what the perceiver reports when it has no flow to fit."""
     return EgoMotion(model=model, matrix=IDENTITY.copy(), valid=False, support=0.0,
                      rms_residual_px=0.0)
 
 
-def predict(matrix: F64, xs: F32, ys: F32) -> tuple[F64, F64]:
+def predict(matrix: F64, xs: NDArray[np.floating], ys: NDArray[np.floating]) -> tuple[F64, F64]:
     """Flow (u, v) the model predicts at current-frame points: x - model(x)."""
     den = matrix[2, 0] * xs + matrix[2, 1] * ys + matrix[2, 2]
     px = (matrix[0, 0] * xs + matrix[0, 1] * ys + matrix[0, 2]) / den
     py = (matrix[1, 0] * xs + matrix[1, 1] * ys + matrix[1, 2]) / den
-    return xs - px, ys - py
+    return np.asarray(xs - px, np.float64), np.asarray(ys - py, np.float64)
 
 
 def _design(xs: F64, ys: F64, px: F64, py: F64, model: str) -> tuple[F64, F64]:
@@ -42,7 +55,14 @@ def _design(xs: F64, ys: F64, px: F64, py: F64, model: str) -> tuple[F64, F64]:
     px (h7 x + h8 y + 1) = h1 x + h2 y + h3 (and likewise for py)."""
     n = len(xs)
     one, zero = np.ones(n), np.zeros(n)
-    if model == "affine":
+    if model == "translation":
+        rows_x = np.stack([one, zero], axis=1)
+        rows_y = np.stack([zero, one], axis=1)
+        return np.concatenate([rows_x, rows_y]), np.concatenate([px - xs, py - ys])
+    if model == "similarity":
+        rows_x = np.stack([xs, -ys, one, zero], axis=1)
+        rows_y = np.stack([ys, xs, zero, one], axis=1)
+    elif model == "affine":
         rows_x = np.stack([xs, ys, one, zero, zero, zero], axis=1)
         rows_y = np.stack([zero, zero, zero, xs, ys, one], axis=1)
     else:
@@ -51,20 +71,93 @@ def _design(xs: F64, ys: F64, px: F64, py: F64, model: str) -> tuple[F64, F64]:
     return np.concatenate([rows_x, rows_y]), np.concatenate([px, py])
 
 
+def _to_matrix(params: F64, model: str) -> F64:
+    if model == "translation":
+        tx, ty = params
+        return np.array([[1.0, 0.0, tx], [0.0, 1.0, ty], [0.0, 0.0, 1.0]])
+    if model == "similarity":
+        a, b, tx, ty = params
+        return np.array([[a, -b, tx], [b, a, ty], [0.0, 0.0, 1.0]])
+    if model == "affine":
+        return np.append(params, [0.0, 0.0, 1.0]).reshape(3, 3)
+    return np.append(params, 1.0).reshape(3, 3)
+
+
 def _solve(a: F64, b: F64, w: F64, model: str) -> F64 | None:
-    """Weighted least squares by the normal equations (a few hundred rows, 6-8 unknowns);
+    """Weighted least squares by the normal equations (a few hundred rows, 2-8 unknowns);
     None when degenerate."""
-    ww = np.concatenate([w, w])[:, None]
-    ata = a.T @ (a * ww)
-    atb = (a * ww).T @ b
+    aw = a * np.concatenate([w, w])[:, None]
     try:
-        params = np.linalg.solve(ata, atb)
+        params = np.linalg.solve(a.T @ aw, aw.T @ b)
     except np.linalg.LinAlgError:
         return None
     if not np.isfinite(params).all():
         return None
-    h = np.append(params, 1.0) if model != "affine" else np.append(params, [0.0, 0.0, 1.0])
-    return np.asarray(h.reshape(3, 3), dtype=np.float64)
+    return _to_matrix(params, model)
+
+
+def _apply(h: F64, nx: F64, ny: F64) -> tuple[F64, F64]:
+    den = h[2, 0] * nx + h[2, 1] * ny + h[2, 2]
+    den = np.where(np.abs(den) > 1e-9, den, 1e-9)
+    return (h[0, 0] * nx + h[0, 1] * ny + h[0, 2]) / den, (h[1, 0] * nx + h[1, 1] * ny + h[1, 2]) / den
+
+
+def _hypotheses(nx: F64, ny: F64, npx: F64, npy: F64, prior: F64 | None) -> F64:
+    """(k, 3, 3) candidate models: the prior, the median translation, three-block affines."""
+    out = [IDENTITY.copy()]
+    if prior is not None:
+        out.append(prior)
+    out.append(_to_matrix(np.array([np.median(npx - nx), np.median(npy - ny)]), "translation"))
+    n = len(nx)
+    rng = np.random.default_rng(_SEED)
+    picks = rng.integers(0, n, size=(_HYPOTHESES, 3))
+    m = np.stack([nx[picks], ny[picks], np.ones_like(nx[picks])], axis=-1)  # (k, 3, 3)
+    det = np.linalg.det(m)
+    # A near-collinear sample fixes nothing: drop it (the affine would be wild).
+    ok = np.abs(det) > 1e-4
+    if ok.any():
+        rhs = np.stack([npx[picks[ok]], npy[picks[ok]]], axis=-1)  # (k, 3, 2)
+        sol = np.linalg.solve(m[ok], rhs)  # (k, 3, 2): columns are the x and y rows of A
+        aff = np.zeros((int(ok.sum()), 3, 3))
+        aff[:, 0, :] = sol[:, :, 0]
+        aff[:, 1, :] = sol[:, :, 1]
+        aff[:, 2, 2] = 1.0
+        return np.concatenate([np.stack(out), aff])
+    return np.stack(out)
+
+
+def _residuals(hs: F64, nx: F64, ny: F64, npx: F64, npy: F64) -> F64:
+    """(k, n) residual distance of every block under each of k models."""
+    den = hs[:, 2, 0, None] * nx + hs[:, 2, 1, None] * ny + hs[:, 2, 2, None]
+    den = np.where(np.abs(den) > 1e-9, den, 1e-9)
+    ex = (hs[:, 0, 0, None] * nx + hs[:, 0, 1, None] * ny + hs[:, 0, 2, None]) / den - npx
+    ey = (hs[:, 1, 0, None] * nx + hs[:, 1, 1, None] * ny + hs[:, 1, 2, None]) / den - npy
+    return np.asarray(np.hypot(ex, ey), np.float64)
+
+
+def _spread(nx: F64, ny: F64, w: F64) -> float:
+    """Std of the positions along their narrower principal axis (weighted)."""
+    total = float(w.sum())
+    if total <= 0:
+        return 0.0
+    mx, my = float(w @ nx) / total, float(w @ ny) / total
+    dx, dy = nx - mx, ny - my
+    cxx, cyy, cxy = float(w @ (dx * dx)) / total, float(w @ (dy * dy)) / total, float(
+        w @ (dx * dy)) / total
+    half_tr = 0.5 * (cxx + cyy)
+    disc = np.sqrt(max(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0.0))
+    return float(np.sqrt(max(half_tr - disc, 0.0)))
+
+
+def _model_for(spread: float, n: int, wanted: str) -> str:
+    """The richest model the agreeing blocks determine, up to the configured one."""
+    if wanted == "homography" and spread >= _SPREAD_HOMOGRAPHY and n >= 3 * _MIN_BLOCKS:
+        return "homography"
+    if spread >= _SPREAD_AFFINE and n >= 2 * _MIN_BLOCKS:
+        return "affine"
+    if spread >= _SPREAD_SIMILARITY:
+        return "similarity"
+    return "translation"
 
 
 def fit_egomotion(
@@ -76,51 +169,77 @@ def fit_egomotion(
     cfg: EgoMotionConfig,
     *,
     norm_px: float,
+    prior: F64 | None = None,
 ) -> EgoMotion:
     """Fit the configured model to per-block flow (input-frame px) at block centres ``xs, ys``.
 
     ``norm_px`` (e.g. half the frame diagonal) scales coordinates to about [-1, 1] so the normal
-    equations stay well conditioned. The result's matrix is in input-frame pixels.
+    equations stay well conditioned. ``prior`` (last frame's matrix, input-frame pixels) is one
+    more starting hypothesis: the camera's motion changes little from frame to frame. The
+    result's matrix is in input-frame pixels; ``valid`` is False (and the matrix the identity)
+    when too few blocks agree on one motion or they cover too small a part of the frame.
     """
     gx, gy = np.meshgrid(xs.astype(np.float64), ys.astype(np.float64))
     gx, gy = gx.ravel(), gy.ravel()
-    fu, fv, fw = u.ravel().astype(np.float64), v.ravel().astype(np.float64), weight.ravel()
+    fu, fv = u.ravel().astype(np.float64), v.ravel().astype(np.float64)
+    fw = weight.ravel().astype(np.float64)
     good = (fw >= cfg.min_weight) & np.isfinite(fu) & np.isfinite(fv)
-    support = float(good.mean()) if good.size else 0.0
-    if good.sum() < _MIN_BLOCKS or support < cfg.min_support:
-        return EgoMotion(cfg.model, IDENTITY.copy(), False, support, 0.0)
+    n_blocks = max(good.size, 1)
+    total_w = float(fw[np.isfinite(fw)].sum())
     idx = np.flatnonzero(good)
+    if len(idx) < _MIN_BLOCKS or len(idx) < cfg.min_support * n_blocks:
+        return EgoMotion(cfg.model, IDENTITY.copy(), False, 0.0, 0.0)
     if len(idx) > _MAX_FIT_BLOCKS:
-        # A regular subsample keeps the spatial spread; 8 parameters need no more.
         idx = idx[:: -(-len(idx) // _MAX_FIT_BLOCKS)]
-    good = np.zeros_like(good)
-    good[idx] = True
     cx, cy = gx.mean(), gy.mean()
     t = np.array([[1 / norm_px, 0, -cx / norm_px], [0, 1 / norm_px, -cy / norm_px], [0, 0, 1]])
-    nx, ny = (gx[good] - cx) / norm_px, (gy[good] - cy) / norm_px
-    npx, npy = nx - fu[good] / norm_px, ny - fv[good] / norm_px
-    w0 = fw[good].astype(np.float64)
-    w = w0.copy()
-    h_norm: F64 | None = None
+    t_inv = np.linalg.inv(t)
+    nx, ny = (gx[idx] - cx) / norm_px, (gy[idx] - cy) / norm_px
+    npx, npy = nx - fu[idx] / norm_px, ny - fv[idx] / norm_px
+    w0 = fw[idx]
+    inlier_n = cfg.inlier_px / norm_px
+    prior_n = t @ prior @ t_inv if prior is not None else None
+
+    # Start: the hypothesis most blocks agree with (count, not weight; see the docstring).
+    hyps = _hypotheses(nx, ny, npx, npy, prior_n)
+    agree = _residuals(hyps, nx, ny, npx, npy) <= inlier_n
+    best = int(np.argmax(agree.sum(axis=1)))
+    inlier = agree[best]
+    if inlier.sum() < _MIN_BLOCKS:
+        return EgoMotion(cfg.model, IDENTITY.copy(), False, 0.0, 0.0)
+
+    model = _model_for(_spread(nx[inlier], ny[inlier], np.ones(int(inlier.sum()))),
+                       int(inlier.sum()), cfg.model)
+    a, b = _design(nx, ny, npx, npy, model)
     huber = cfg.huber_px / norm_px
-    resid = np.zeros_like(nx)
-    a, b = _design(nx, ny, npx, npy, cfg.model)
+    w = w0 * inlier
+    h_norm = hyps[best]
+    resid = _residuals(h_norm[None], nx, ny, npx, npy)[0]
     for _ in range(cfg.iterations):
-        h_norm = _solve(a, b, w, cfg.model)
-        if h_norm is None:
-            return EgoMotion(cfg.model, IDENTITY.copy(), False, support, 0.0)
-        den = h_norm[2, 0] * nx + h_norm[2, 1] * ny + 1.0
-        ex = (h_norm[0, 0] * nx + h_norm[0, 1] * ny + h_norm[0, 2]) / den - npx
-        ey = (h_norm[1, 0] * nx + h_norm[1, 1] * ny + h_norm[1, 2]) / den - npy
-        resid = np.hypot(ex, ey)
-        # Huber: full weight inside the threshold, falling as 1/r outside; outliers (the
-        # objects we are looking for, parallax) lose their pull on the fit.
+        solved = _solve(a, b, w, model)
+        if solved is None:
+            break
+        h_norm = solved
+        resid = _residuals(h_norm[None], nx, ny, npx, npy)[0]
+        # Huber inside the cut-off (full weight, then falling as 1/r), nothing beyond it: an
+        # object or a mismatch loses all pull on the fit.
         w = w0 * np.where(resid <= huber, 1.0, huber / np.maximum(resid, 1e-12))
-    assert h_norm is not None
-    matrix = np.linalg.inv(t) @ h_norm @ t
+        w *= resid <= 2.0 * inlier_n
+    inlier = resid <= inlier_n
+    n_in = int(inlier.sum())
+    matrix = t_inv @ h_norm @ t
     matrix /= matrix[2, 2]
-    inlier = resid <= 3.0 * huber
-    kept = float((w0 * inlier).sum() / max(w0.sum(), 1e-12))
+    in_w = float((w0 * inlier).sum())
+    fraction = in_w / max(float(w0.sum()), 1e-12)
     rms = float(np.sqrt(np.average(resid**2, weights=w0 * inlier + 1e-12))) * norm_px
-    valid = kept * support >= cfg.min_support * 0.5 and inlier.sum() >= _MIN_BLOCKS
-    return EgoMotion(cfg.model, matrix, bool(valid), support * kept, rms)
+    # Subsampling thins the blocks evenly: scale the kept weight back to the whole field.
+    support = min(in_w * (good.sum() / len(idx)) / max(total_w, 1e-12), 1.0)
+    valid = (
+        n_in >= _MIN_BLOCKS
+        and n_in * (good.sum() / len(idx)) >= cfg.min_support * n_blocks
+        and fraction >= cfg.min_inlier_fraction
+        and np.isfinite(matrix).all()
+    )
+    if not valid:
+        return EgoMotion(cfg.model, IDENTITY.copy(), False, support, rms)
+    return EgoMotion(model, np.asarray(matrix, np.float64), True, support, rms)

@@ -14,13 +14,13 @@ from numpy.typing import NDArray
 
 from service.config import EgoMotionConfig, VisionConfig
 from service.errors import FrameError
-from service.messages import Detections, FlowField, Tracks
+from service.messages import Detections, EgoMotion, FlowField, Tracks
 from service.vision.blockflow import BlockFlow, block_centers, block_flow
-from service.vision.detect import DetectorState, Residual, detect
+from service.vision.detect import DetectorState, Focus, Residual, detect
 from service.vision.egomotion import fit_egomotion, no_motion, predict
 from service.vision.frames import to_gray
 from service.vision.prefilter import prefilter
-from service.vision.track import TrackerState, update
+from service.vision.track import TrackerState, predicted_centers, update
 
 F32 = NDArray[np.float32]
 _PREDICTION_FIT = EgoMotionConfig(model="affine", iterations=2)
@@ -129,13 +129,21 @@ class Perception:
 
 
 class Perceiver:
-    """Ego-motion, detection and tracking over successive flow fields."""
+    """Ego-motion, detection and tracking over successive flow fields.
+
+    When the ego-motion fit fails (open sky, a blurred frame) detection goes on with the last
+    valid motion for ``egomotion.hold_frames`` frames (the camera's motion is smooth), then
+    with none (a camera on blank sky sees nothing it could compensate); the published
+    ``EgoMotion`` keeps ``valid`` False either way, so the decision stage knows.
+    """
 
     def __init__(self, cfg: VisionConfig, fps: float = 30.0) -> None:
         self._cfg = cfg
         self._fps = fps
         self._det = DetectorState()
         self._trk = TrackerState()
+        self._held: NDArray[np.float64] | None = None  # last valid ego-motion matrix
+        self._since_valid = 0
 
     def step(self, flow: FlowField) -> Perception:
         h, w = flow.frame_shape
@@ -147,13 +155,31 @@ class Perceiver:
                 dets, Tracks(flow.frame_id, flow.t_capture, False, tracks, (h, w), False,
                              self._fps), None
             )
+        hold = self._cfg.egomotion.hold_frames
+        prior = self._held if self._since_valid <= hold else None
         ego = fit_egomotion(
             flow.u_px, flow.v_px, flow.weight, flow.centers_x_px, flow.centers_y_px,
-            self._cfg.egomotion, norm_px=0.5 * float(np.hypot(h, w)),
+            self._cfg.egomotion, norm_px=0.5 * float(np.hypot(h, w)), prior=prior,
         )
-        objects, threshold, self._det, residual = detect(flow, ego, self._cfg.detect, self._det)
+        if ego.valid:
+            self._held, self._since_valid = ego.matrix, 0
+        else:
+            self._since_valid += 1
+            used = self._held if self._held is not None and self._since_valid <= hold else None
+            if used is not None:
+                ego = EgoMotion(ego.model, used, False, ego.support, ego.rms_residual_px)
+        focus = [
+            Focus(x, y, 0.5 * t.size_px + flow.block_px)
+            for t, (x, y) in zip(self._trk.tracks, predicted_centers(self._trk, ego.matrix),
+                                 strict=True)
+            if t.confirmed
+        ]
+        objects, threshold, self._det, residual = detect(
+            flow, ego, self._cfg.detect, self._det, focus=focus
+        )
         dets = Detections(flow.frame_id, flow.t_capture, True, objects, threshold, ego, (h, w))
-        self._trk, tracks = update(self._trk, objects, self._cfg.track, fps=self._fps)
+        self._trk, tracks = update(self._trk, objects, self._cfg.track, fps=self._fps,
+                                   ego=ego.matrix)
         return Perception(
             dets,
             Tracks(flow.frame_id, flow.t_capture, True, tracks, (h, w), ego.valid, self._fps),
