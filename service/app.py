@@ -64,7 +64,7 @@ class CameraFactory(Protocol):
     """Opens the camera ``cfg`` names; called in a worker thread (opening can block)."""
 
     def __call__(
-        self, cfg: CameraConfig, on_event: CameraEvents, telemetry: TelemetryView
+        self, cfg: CameraConfig, on_event: CameraEvents, telemetry: TelemetryView, /
     ) -> FrameSource: ...
 
 
@@ -222,7 +222,9 @@ class App:
         self.cfg = cfg
         self.dry_run = dry_run
         self._camera_factory = camera
-        self.vehicle = vehicle if vehicle is not None else build_vehicle(cfg.vehicle, dry_run=dry_run)
+        self.vehicle = (
+            vehicle if vehicle is not None else build_vehicle(cfg.vehicle, dry_run=dry_run)
+        )
         self.notifier = notifier if notifier is not None else Notifier.from_env()
         self._watchdog_interval_s = watchdog_interval_s
         self._handle_signals = handle_signals
@@ -262,6 +264,7 @@ class App:
         self.stop_reason: str | None = None
         self._stop = asyncio.Event()
         self._source: FrameSource | None = None
+        self._capture_started = False  # from then on the capture stage closes the source
         self._latest_telemetry: Telemetry | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -277,10 +280,6 @@ class App:
         self.notifier.stopping(f"stopping: {reason}")
         if isinstance(self._source, ReconnectingSource):
             self._source.close()  # thread-safe: ends a reconnect wait in progress
-
-    @property
-    def stopping(self) -> bool:
-        return self._stop.is_set()
 
     async def run(self) -> int:
         """Run until stopped; the exit code (0 after a requested stop, EX_SOFTWARE on a fault).
@@ -302,7 +301,10 @@ class App:
         exit_code = 0
         try:
             self._source = await asyncio.to_thread(
-                self._camera_factory, cfg.camera, self._camera_event_from_thread, self._telemetry_now
+                self._camera_factory,
+                cfg.camera,
+                self._camera_event_from_thread,
+                self._telemetry_now,
             )
             self.status.camera_source = self._source.describe()
             self.metrics.set_link("camera", True)
@@ -433,6 +435,7 @@ class App:
 
     async def _capture(self) -> None:
         assert self._source is not None
+        self._capture_started = True
         await capture.run(
             self._source,
             self.frames,
@@ -455,7 +458,8 @@ class App:
             log_event = log.info if up else log.warning
             log_event("vehicle_link", state=event.state.value, detail=event.detail)
             self.recorder.record(
-                "link", {"link": "vehicle", "state": event.state.value, "detail": event.detail},
+                "link",
+                {"link": "vehicle", "state": event.state.value, "detail": event.detail},
                 t=event.t_s,
             )
 
@@ -478,7 +482,8 @@ class App:
 
     async def _announce_running(self) -> None:
         """Log once that frames go through every stage (what READY=1 tells systemd)."""
-        while self.heartbeat.stale(self.cfg.health.heartbeat_budget_s, PIPELINE_STAGES):
+        # Polled, as the watchdog polls it: heartbeats are plain counters, not events.
+        while self.heartbeat.stale(self.cfg.health.heartbeat_budget_s, PIPELINE_STAGES):  # noqa: ASYNC110
             await asyncio.sleep(0.05)
         log.info("running", camera=self.status.camera_source, state=self.status.state)
 
@@ -492,7 +497,9 @@ class App:
                 await self.vehicle.close()  # the adapter's safe leave: HOLD if it streamed
             log.info("vehicle_closed", was_streaming=was_streaming)
         except TimeoutError:
-            log.error("vehicle_close_timeout", budget_s=VEHICLE_CLOSE_S, was_streaming=was_streaming)
+            log.exception(
+                "vehicle_close_timeout", budget_s=VEHICLE_CLOSE_S, was_streaming=was_streaming
+            )
         except Exception as exc:
             log.exception("vehicle_close_failed", error=_describe(exc))
         try:
@@ -500,6 +507,8 @@ class App:
                 await self.health.close()
         except TimeoutError:
             log.warning("health_close_timeout", budget_s=HEALTH_CLOSE_S)
+        if self._source is not None and not self._capture_started:
+            await asyncio.to_thread(self._source.close)  # stopped before the pipeline began
         self.recorder.close()
         self.notifier.close()
         self._remove_signals()
@@ -561,9 +570,8 @@ class App:
     def _summary(self) -> str:
         s = self.status
         vehicle = "none" if not s.vehicle_required else ("up" if s.vehicle_link_up else "down")
-        return (
-            f"state {s.state}; camera {'up' if s.camera_up else 'down'}; vehicle {vehicle}"
-            + ("; dry run" if self.dry_run else "")
+        return f"state {s.state}; camera {'up' if s.camera_up else 'down'}; vehicle {vehicle}" + (
+            "; dry run" if self.dry_run else ""
         )
 
     def _fps(self) -> float:

@@ -45,7 +45,7 @@ class FlowConfig(_Section):
     coarse_radius_px: int = Field(2, ge=1, le=8)  # exhaustive radius at the coarsest level
     refine_radius_px: int = Field(1, ge=1, le=3)  # diamond steps at the intermediate levels
     # Finest level: Lucas-Kanade steps ("gradient"; the first from the integer match, then from
-    # bilinear warps) or diamond steps before the fit of the SAD minimum (the other methods).
+    # bilinear fetches, checked by SAD) or diamond steps before the fit of the SAD minimum.
     refine_iterations: int = Field(2, ge=1, le=4)
     subpixel: Literal["parabola", "equiangular", "gradient", "none"] = "gradient"  # SAD minimum
     max_flow_px: int = Field(24, ge=2, le=128)  # largest vector searched, working-image px
@@ -74,7 +74,8 @@ class DetectConfig(_Section):
 
     The speed a block is tested with is its residual speed times ``min(weight / full_weight,
     1)``: a poorly textured block's flow is that much less certain, so it must move that much
-    more to count.
+    more to count. With the motion-compensated difference from the flow step, a block must
+    also have changed ``change_ratio`` times more than the blocks around it.
     """
 
     k_sigma: float = Field(4.0, gt=0.0)
@@ -85,21 +86,29 @@ class DetectConfig(_Section):
     min_speed_px_per_frame: float = Field(0.8, ge=0.0)  # floor under T_V
     min_weight: float = Field(0.1, ge=0.0, le=1.0)  # blocks below this weight never detect
     full_weight: float = Field(0.4, gt=0.0, le=1.0)  # block weight whose speed counts in full
+    # Residual along a block's edge counts sqrt(lambda_min / lambda_max) of its structure tensor,
+    # but at least sqrt(aperture_floor) (1: the plain speed).
+    aperture_floor: float = Field(0.1, ge=0.0, le=1.0)
     track_ratio: float = Field(0.6, gt=0.0, le=1.0)  # T_V is this much lower at a track
-    border_ratio: float = Field(2.0, ge=1.0)  # ... and this much higher on the outermost blocks
+    border_ratio: float = Field(3.0, ge=1.0)  # ... and this much higher near the frame's edge
+    border_blocks: int = Field(2, ge=0)  # rings of blocks along the edge that border_ratio covers
+    change_ratio: float = Field(3.0, ge=0.0)  # compensated difference vs the local one (0: off)
     max_area_fraction: float = Field(0.25, gt=0.0, le=1.0)  # larger blobs are a bad ego fit
 
 
 class TrackConfig(_Section):
-    """Association, confirmation (m of n) and ending of tracks."""
+    """Association, confirmation (m consistent hits of n frames) and ending of tracks."""
 
     gate_px: float = Field(24.0, gt=0.0)  # around the motion-compensated prediction
-    flow_gate_px: float = Field(8.0, gt=0.0)  # flow-implied origin vs the track: a consistent hit
-    flow_gate_ratio: float = Field(0.5, ge=0.0)  # ... plus this fraction of the residual speed
+    # A consistent hit: the track moved against the background at least (1 - flow_gate_ratio)
+    # of what its flow, summed since an anchor, says, less flow_gate_px.
+    flow_gate_px: float = Field(4.0, gt=0.0)
+    flow_gate_ratio: float = Field(0.5, ge=0.0, le=1.0)
+    anchor_frames: int = Field(10, ge=2, le=64)  # the flow is checked over up to this many frames
     confirm_hits: int = Field(3, ge=1)  # m
     confirm_window: int = Field(5, ge=1)  # n
     max_misses: int = Field(5, ge=1)
-    velocity_alpha: float = Field(0.5, gt=0.0, le=1.0)  # smoothing of the residual velocity
+    velocity_alpha: float = Field(0.5, gt=0.0, le=1.0)  # smoothing of a track's velocities
     growth_frames: int = Field(15, ge=3, le=64)  # hits the size growth rate is fitted over
     growth_alpha: float = Field(0.3, gt=0.0, le=1.0)  # smoothing of the size growth rate
 
@@ -201,6 +210,7 @@ class DecisionConfig(_Section):
     action: Literal["avoid", "hold", "reroute"] = "avoid"
     max_speed_m_s: float = Field(3.0, gt=0.0, le=15.0)
     max_avoid_s: float = Field(6.0, gt=0.0)
+    min_avoid_s: float = Field(0.0, ge=0.0)  # a sidestep lasts at least this (0: until clear)
     clear_s: float = Field(2.0, gt=0.0)  # T_clear: path clear this long before resuming
     min_altitude_m: float = Field(5.0, ge=0.0)  # no vertical escape below this
     max_retriggers: int = Field(2, ge=0)  # per track, then hold for the operator

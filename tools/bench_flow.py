@@ -16,8 +16,9 @@ Cost: wall time of one method on one frame pair, from grey uint8 frames to its f
 - ``dis_ultrafast``, ``dis_fast``: OpenCV DIS with those presets; ``farneback``: OpenCV
   Farneback with typical parameters (pyramid 0.5 x 3 levels, window 15, 3 iterations, poly 5/1.2).
 Every method runs on every pair once per repeat, methods interleaved in a rotating order so that
-load from other processes falls on all alike; ``ms`` is the median over repeats of the mean
-per-pair time. Compare methods as ratios within one run, not across runs.
+load from other processes falls on all alike; ``ms`` is, per pair, the median over repeats
+(robust to a busy machine's stalls), averaged over the pairs. Compare methods as ratios within
+one run, not across runs.
 
 Accuracy: endpoint error at OUR block centres (px of the input frame), mean over all centres of
 all pairs, ignoring centres whose ground truth is unknown (any unknown pixel among the four that
@@ -38,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -53,7 +53,7 @@ from numpy.typing import NDArray
 from service.config import FlowConfig, PrefilterConfig
 from service.sim.suite import EGO_MOTIONS, SCENES, flow_pair
 from service.vision.blockflow import block_centers, block_flow
-from service.vision.prefilter import prefilter
+from service.vision.prefilter import prefilter, working_shape
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
@@ -79,17 +79,16 @@ class Pair:
     cy: F32
 
 
-# A method turns a pair and the cached prefilter of its second frame into (rows, cols, 2)
-# first -> second flow in input px at the block centres. Only the call itself is timed.
-Runner = Callable[[Pair, F32], F32]
+# A method turns a pair and the cached prefilter of its second frame into its wall time (s) and
+# the (rows, cols, 2) first -> second flow in input px at the block centres. Only the flow
+# computation is timed, not the sampling at the centres.
+Runner = Callable[[Pair, F32], tuple[float, F32]]
 
 
 def _centres(height: int, width: int, pre: PrefilterConfig, flow: FlowConfig) -> tuple[F32, F32]:
     """Our block centres in input px (the pipeline's working-to-input mapping)."""
     scale = 2**pre.pyramid_level
-    hs, ws = height, width
-    for _ in range(pre.pyramid_level):  # pyrDown sizes: (n + 1) // 2
-        hs, ws = (hs + 1) // 2, (ws + 1) // 2
+    hs, ws = working_shape(height, width, pre)
     xs, ys = block_centers(hs, ws, flow.block_px)
     xi = np.minimum((xs + 0.5) * scale - 0.5, width - 1)
     yi = np.minimum((ys + 0.5) * scale - 0.5, height - 1)
@@ -119,25 +118,29 @@ def _gray(bgr: U8) -> U8:
 def make_runners(pre: PrefilterConfig, flow: FlowConfig) -> dict[str, Runner]:
     """The four methods; each samples its own output at the pair's block centres."""
 
-    def block(pair: Pair, second_pre: F32) -> F32:
+    def block(pair: Pair, second_pre: F32) -> tuple[float, F32]:
+        t0 = time.perf_counter()
         cur = prefilter(pair.first, pre, None).image
         bf = block_flow(second_pre, cur, flow)
+        elapsed = time.perf_counter() - t0
         # Ours says where first's blocks were in second, as first - second: negated.
         scale = float(2**pre.pyramid_level)
-        return np.stack([bf.u, bf.v], axis=-1) * np.float32(-scale)
+        return elapsed, np.stack([bf.u, bf.v], axis=-1) * np.float32(-scale)
 
     def dense(make: Callable[[], Any]) -> Runner:
         engine = make()
 
-        def run(pair: Pair, second_pre: F32) -> F32:
+        def run(pair: Pair, _second_pre: F32) -> tuple[float, F32]:
+            t0 = time.perf_counter()
             f = engine(pair.first, pair.second)
-            return sample(np.asarray(f, np.float32), pair.cx, pair.cy)
+            elapsed = time.perf_counter() - t0
+            return elapsed, sample(np.asarray(f, np.float32), pair.cx, pair.cy)
 
         return run
 
     def dis(preset: int) -> Callable[[], Any]:
         def make() -> Any:
-            d = cv2.DISOpticalFlow_create(preset)
+            d = cv2.DISOpticalFlow_create(preset)  # type: ignore[attr-defined]  # not in the stubs
             return lambda a, b: d.calc(a, b, None)
 
         return make
@@ -154,7 +157,13 @@ def make_runners(pre: PrefilterConfig, flow: FlowConfig) -> dict[str, Runner]:
 
 
 def suite_pairs(
-    width: int, height: int, seeds: int, limit: int | None, pre: PrefilterConfig, flow: FlowConfig
+    width: int,
+    height: int,
+    seeds: int,
+    limit: int | None,
+    *,
+    pre: PrefilterConfig,
+    flow: FlowConfig,
 ) -> list[Pair]:
     """The synthetic suite at one resolution: every ego-motion x scene per seed."""
     cx, cy = _centres(height, width, pre, flow)
@@ -176,11 +185,11 @@ def middlebury_pair(folder: Path, pre: PrefilterConfig, flow: FlowConfig) -> Pai
     paths = [folder / name for name in ("frame10.png", "frame11.png", "flow10.flo")]
     if not all(p.is_file() for p in paths):
         return None
-    f10 = cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
-    f11 = cv2.imread(str(paths[1]), cv2.IMREAD_GRAYSCALE)
+    frames = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths[:2]]
     truth = np.asarray(cv2.readOpticalFlow(str(paths[2])), np.float32)
-    if f10 is None or f11 is None or truth.ndim != 3:
+    if frames[0] is None or frames[1] is None or truth.ndim != 3:
         raise ValueError(f"bench_flow: could not read the Middlebury pair in {folder}")
+    f10, f11 = (np.asarray(f, np.uint8) for f in frames)
     truth = np.where((np.abs(truth) > _UNKNOWN_FLO).any(axis=-1, keepdims=True), np.nan, truth)
     h, w = f10.shape
     cx, cy = _centres(h, w, pre, flow)
@@ -194,22 +203,23 @@ class Result:
     epe_by_label: dict[str, float]
 
 
-def run_pairs(pairs: Sequence[Pair], runners: dict[str, Runner], repeats: int,
-              pre: PrefilterConfig) -> dict[str, Result]:
-    """Time (interleaved, median over repeats of the mean per pair) and score every method."""
+def run_pairs(
+    pairs: Sequence[Pair], runners: dict[str, Runner], repeats: int, pre: PrefilterConfig
+) -> dict[str, Result]:
+    """Time (interleaved; per pair the median over repeats, then the mean over pairs) and
+    score every method."""
     cached = [prefilter(p.second, pre, None).image for p in pairs]
     names = list(runners)
     for name in names:  # warm up: allocations, memoised grids, OpenCV's first-call costs
         runners[name](pairs[0], cached[0])
-    per_repeat = {name: [0.0] * repeats for name in names}
+    times = {name: np.zeros((len(pairs), repeats)) for name in names}
     errors: dict[str, list[F32]] = {name: [] for name in names}
     for r in range(repeats):
         for i, (pair, second_pre) in enumerate(zip(pairs, cached, strict=True)):
             k = (r + i) % len(names)
             for name in names[k:] + names[:k]:
-                t0 = time.perf_counter()
-                out = runners[name](pair, second_pre)
-                per_repeat[name][r] += time.perf_counter() - t0
+                elapsed, out = runners[name](pair, second_pre)
+                times[name][i, r] = elapsed
                 if r == 0:
                     errors[name].append(np.hypot(*np.moveaxis(out - pair.truth, -1, 0)))
     results = {}
@@ -218,7 +228,7 @@ def run_pairs(pairs: Sequence[Pair], runners: dict[str, Runner], repeats: int,
         for pair, err in zip(pairs, errors[name], strict=True):
             labels.setdefault(pair.label, []).append(err)
         results[name] = Result(
-            ms=1e3 * statistics.median(per_repeat[name]) / len(pairs),
+            ms=1e3 * float(np.median(times[name], axis=1).mean()),
             epe=_mean_known(errors[name]),
             epe_by_label={k: _mean_known(v) for k, v in labels.items()},
         )
@@ -242,10 +252,14 @@ def _resolution(text: str) -> tuple[int, int]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m tools.bench_flow", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m tools.bench_flow", description=__doc__.split("\n")[0]
+    )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--seeds", type=int, default=3, help="seeds per ego-motion x scene (3)")
-    p.add_argument("--pairs", type=int, default=None, help="at most this many suite pairs per resolution")
+    p.add_argument(
+        "--pairs", type=int, default=None, help="at most this many suite pairs per resolution"
+    )
     p.add_argument("--repeats", type=int, default=7, help="timed passes over all pairs (7)")
     p.add_argument(
         "--resolutions",
@@ -253,8 +267,12 @@ def _parser() -> argparse.ArgumentParser:
         default=[(640, 480), (320, 240)],
         help="comma-separated WIDTHxHEIGHT list (640x480,320x240)",
     )
-    p.add_argument("--middlebury", type=Path, default=DEFAULT_MIDDLEBURY,
-                   help="folder with frame10.png, frame11.png, flow10.flo")
+    p.add_argument(
+        "--middlebury",
+        type=Path,
+        default=DEFAULT_MIDDLEBURY,
+        help="folder with frame10.png, frame11.png, flow10.flo",
+    )
     return p
 
 
@@ -285,7 +303,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out: dict[str, Any] = {"resolution": {}}
     tables = []
     for w, h in args.resolutions:
-        pairs = suite_pairs(w, h, args.seeds, args.pairs, pre, flow)
+        pairs = suite_pairs(w, h, args.seeds, args.pairs, pre=pre, flow=flow)
         res = run_pairs(pairs, runners, args.repeats, pre)
         out["resolution"][f"{w}x{h}"] = {k: {"ms": r.ms, "epe": r.epe} for k, r in res.items()}
         tables.append(_table(f"suite {w}x{h}, {len(pairs)} pairs, EPE by ego-motion:", res))

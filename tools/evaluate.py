@@ -1,6 +1,7 @@
 """Detection performance of the full vision pipeline on ground truth.
 
     python -m tools.evaluate [--json] [--plot DIR] [--suite synthetic|real] [--sequences N]
+                             [--per-sequence]
 
 Synthetic suite (service.sim.suite): frame-level detection probability for objects of >= 4 px
 from their 5th visible frame, per-object detection rate (detected in at least half of its
@@ -11,7 +12,11 @@ as estimated from the frames by OpenCV's DIS flow (not by our detector).
 
 Reported objects are confirmed tracks detected in the frame. A reported object matches a truth
 box when their boxes overlap after growing the truth box by ``MATCH_MARGIN_PX``; any reported
-object that matches no truth is a false alarm.
+object that matches no truth is a false alarm. The JSON also breaks the figures down by
+sequence (``by_sequence``). ``--plot DIR`` writes the ROC over K (eq. 4's threshold) and
+annotated frames as in the paper's Fig. 3 (a red box and a green centre per reported object,
+the truth in thin yellow): every 30th frame, and frames with a false alarm or a missed object,
+so that false alarms can be looked at before anything is tuned away.
 """
 
 from __future__ import annotations
@@ -44,6 +49,8 @@ MIN_RELATIVE_PX_PER_FRAME = 1.0
 DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 REAL_DIR = DATA_DIR / "svanstrom_visible"
 K_SWEEP = (2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
+SAMPLES_PER_SEQUENCE = 3  # of each kind (frame, false_alarm, miss), with --plot
+MAX_SAMPLE_FILES = 40  # of each kind in all
 
 Box = tuple[float, float, float, float]
 
@@ -143,7 +150,8 @@ def score_frame(reported: Sequence[Box], truths: Sequence[TruthObject], tally: T
 
 
 def synthetic_sequences(n: int, n_frames: int, width: int, height: int) -> list[EvalSequence]:
-    from service.sim.suite import render_sequence, suite_specs
+    # Lazily: the real suite and the CLI's error paths need no renderer.
+    from service.sim.suite import render_sequence, suite_specs  # noqa: PLC0415
 
     def frames(spec: Any) -> Iterator[EvalFrame]:
         visible: dict[int, int] = defaultdict(int)
@@ -152,14 +160,18 @@ def synthetic_sequences(n: int, n_frames: int, width: int, height: int) -> list[
             for o in f.objects:
                 visible[o.id] += 1
                 counted = o.size_px >= MIN_SIZE_PX and visible[o.id] >= FROM_VISIBLE_FRAME
-                truths.append(TruthObject(f"{spec.seed}:{o.id}", tuple(map(float, o.bbox_px)),
-                                          counted))
+                truths.append(TruthObject(f"{spec.seed}:{o.id}", _box(o.bbox_px), counted))
             yield EvalFrame(f.image, tuple(truths))
 
     return [
         EvalSequence(f"synthetic-{s.seed}-{s.ego_motion}-{s.scene}", s.ego_motion, s.fps, frames(s))
         for s in suite_specs(n, n_frames=n_frames, width=width, height=height)
     ]
+
+
+def _box(values: Sequence[float]) -> Box:
+    x, y, w, h = (float(v) for v in values)
+    return (x, y, w, h)
 
 
 def _read_boxes(path: Path) -> dict[int, Box]:
@@ -179,7 +191,7 @@ def relative_motion(prev: NDArray[np.uint8], cur: NDArray[np.uint8], box: Box) -
     From DIS optical flow (OpenCV, medium preset): the median flow inside the box minus the
     median flow of the rest of the frame. Independent of our detector by construction.
     """
-    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)  # type: ignore[attr-defined]
     flow = dis.calc(prev, cur, None)
     h, w = cur.shape
     x, y, bw, bh = box
@@ -212,7 +224,7 @@ def target_motion(clip: Path, boxes: dict[int, Box]) -> dict[int, float]:
             ok, image = cap.read()
             if not ok:
                 break
-            gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+            gray = np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), np.uint8)
             box = boxes.get(index)
             if box is not None and prev is not None:
                 out[index] = relative_motion(prev, gray, box)
@@ -257,7 +269,7 @@ def real_sequences(data_dir: Path = REAL_DIR) -> list[EvalSequence]:
                 if box is not None:
                     counted = motion.get(index, 0.0) >= MIN_RELATIVE_PX_PER_FRAME
                     truths = (TruthObject(f"{clip.stem}:target", box, counted),)
-                yield EvalFrame(image, truths)
+                yield EvalFrame(np.asarray(image, np.uint8), truths)
                 index += 1
         finally:
             cap.release()
@@ -282,16 +294,45 @@ class SequenceResult:
     truths: list[tuple[TruthObject, ...]]
     flow_s: float
     perceive_s: float
-    samples: list[tuple[NDArray[np.uint8], Tracks, tuple[TruthObject, ...]]]
+    samples: list[Sample]
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """A frame worth looking at: every 30th, or one with a false alarm or a missed object."""
+
+    kind: str  # "frame", "false_alarm" or "miss"
+    index: int
+    image: NDArray[np.uint8]
+    tracks: Tracks
+    truths: tuple[TruthObject, ...]
+
+
+def _kind(reported: Sequence[Box], truths: Sequence[TruthObject]) -> str | None:
+    if any(not any(_overlaps(r, t.bbox, MATCH_MARGIN_PX) for t in truths) for r in reported):
+        return "false_alarm"
+    if any(
+        t.counted and not any(_overlaps(r, t.bbox, MATCH_MARGIN_PX) for r in reported)
+        for t in truths
+    ):
+        return "miss"
+    return None
 
 
 def run_sequence(seq: EvalSequence, vision: VisionConfig, keep_samples: int = 0) -> SequenceResult:
-    """Run flow and perception over a sequence, keeping the flow fields for the K sweep."""
+    """Run flow and perception over a sequence, keeping the flow fields for the K sweep.
+
+    With ``keep_samples``, up to that many frames of each kind are kept for looking at: every
+    30th frame, frames with a false alarm, frames with a missed object (the first of each run
+    of them, so the samples spread over the sequence).
+    """
     flow_est = FlowEstimator(vision)
     perceiver = Perceiver(vision, seq.fps)
     flows: list[FlowField] = []
     truths: list[tuple[TruthObject, ...]] = []
-    samples = []
+    samples: list[Sample] = []
+    kept: dict[str, int] = defaultdict(int)
+    last_kind: str | None = None
     flow_s = perceive_s = 0.0
     for i, frame in enumerate(seq.frames):
         t0 = time.perf_counter()
@@ -301,10 +342,17 @@ def run_sequence(seq: EvalSequence, vision: VisionConfig, keep_samples: int = 0)
         t2 = time.perf_counter()
         flow_s += t1 - t0
         perceive_s += t2 - t1
-        flows.append(fl)
+        flows.append(fl)  # with its ego-motion and compensated difference: the sweep reruns
         truths.append(frame.truths)
-        if keep_samples and len(samples) < keep_samples and i % 30 == 29:
-            samples.append((frame.image, result.tracks, frame.truths))
+        if not keep_samples:
+            continue
+        kind = _kind(reported_boxes(result.tracks), frame.truths)
+        if kind is None and i % 30 == 29:
+            kind = "frame"
+        if kind is not None and kind != last_kind and kept[kind] < keep_samples:
+            kept[kind] += 1
+            samples.append(Sample(kind, i, frame.image, result.tracks, frame.truths))
+        last_kind = kind
     return SequenceResult(seq.name, seq.group, flows, truths, flow_s, perceive_s, samples)
 
 
@@ -335,7 +383,8 @@ def evaluate(
     roc: dict[float, Tally] = defaultdict(Tally)
     frames = 0
     flow_s = perceive_s = 0.0
-    samples = []
+    samples: list[tuple[str, Sample]] = []
+    by_sequence: dict[str, dict[str, Any]] = {}
     for seq in tqdm(sequences, desc="sequences", disable=not progress, file=sys.stderr):
         res = run_sequence(seq, cfg.vision, keep_samples)
         tally = score(res, cfg.vision, seq.fps)
@@ -346,7 +395,8 @@ def evaluate(
         frames += len(res.flows)
         flow_s += res.flow_s
         perceive_s += res.perceive_s
-        samples += [(res.name, *s) for s in res.samples]
+        samples += [(res.name, smp) for smp in res.samples]
+        by_sequence[res.name] = {"group": res.group, **tally.summary()}
     ms = 1000.0 * (flow_s + perceive_s) / max(frames, 1)
     out = total.summary()
     out.update(
@@ -357,6 +407,7 @@ def evaluate(
             "perceive_ms_per_frame": 1000.0 * perceive_s / max(frames, 1),
             "sequences": len(sequences),
             "by_motion": {g: t.summary() for g, t in sorted(groups.items())},
+            "by_sequence": by_sequence,
         }
     )
     if sweep:
@@ -376,24 +427,33 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def print_table(name: str, res: dict[str, Any], group_label: str) -> None:
+def print_table(
+    name: str, res: dict[str, Any], group_label: str, *, per_sequence: bool = False
+) -> None:
     print(f"\n{name}: {res['sequences']} sequences, {res['frames']} frames")
-    print(f"  pipeline {res['ms_per_frame']:.2f} ms/frame ({res['fps']:.0f} FPS, one thread; "
-          f"flow {res['flow_ms_per_frame']:.2f}, perception {res['perceive_ms_per_frame']:.2f})")
+    print(
+        f"  pipeline {res['ms_per_frame']:.2f} ms/frame ({res['fps']:.0f} FPS, one thread; "
+        f"flow {res['flow_ms_per_frame']:.2f}, perception {res['perceive_ms_per_frame']:.2f})"
+    )
     cols = ("pd_frame", "pd_object", "fa_per_frame", "counted", "objects", "false_alarms", "frames")
     print(f"  {group_label:<12}" + "".join(f"{c:>14}" for c in cols))
     rows = [*res["by_motion"].items(), ("ALL", res)]
     for g, r in rows:
         print(f"  {g:<12}" + "".join(f"{_fmt(r[c]):>14}" for c in cols))
+    if per_sequence:
+        print(f"\n  {'sequence':<34}" + "".join(f"{c:>14}" for c in cols))
+        for seq, r in res["by_sequence"].items():
+            print(f"  {seq:<34}" + "".join(f"{_fmt(r[c]):>14}" for c in cols))
 
 
 def write_plots(res: dict[str, Any], out_dir: Path, title: str) -> list[Path]:
-    import matplotlib
+    # Lazily: plotting is optional and matplotlib slow to import.
+    import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415
 
-    from service.annotate import annotate
+    from service.annotate import annotate  # noqa: PLC0415
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
@@ -413,19 +473,28 @@ def write_plots(res: dict[str, Any], out_dir: Path, title: str) -> list[Path]:
         fig.savefig(path)
         plt.close(fig)
         written.append(path)
-    for i, (name, image, tracks, truths) in enumerate(res["_samples"][:12]):
-        view = annotate(image, tracks, state=name)
-        for t in truths:  # truth boxes thin and yellow, so the red ones are ours
-            x, y, w, h = (int(round(v)) for v in t.bbox)
+    counts: dict[str, int] = defaultdict(int)
+    for name, smp in res["_samples"]:
+        if counts[smp.kind] >= MAX_SAMPLE_FILES:
+            continue
+        counts[smp.kind] += 1
+        # Reported objects (confirmed and detected in the frame) as in the paper's Fig. 3: a red
+        # box and a green centre; the truth thin and yellow; tentative tracks thin and red.
+        shown = [t for t in smp.tracks.tracks if t.last_detection is not None]
+        view = annotate(smp.image, shown, state=f"{name} #{smp.index} {smp.kind}")
+        for t in smp.truths:
+            x, y, w, h = (round(v) for v in t.bbox)
             cv2.rectangle(view, (x, y), (x + w, y + h), (0, 255, 255), 1)
-        path = out_dir / f"sample_{title}_{i:02d}.png"
+        path = out_dir / f"{title}_{smp.kind}_{counts[smp.kind]:02d}_{name}_{smp.index:04d}.png"
         cv2.imwrite(str(path), view)
         written.append(path)
     return written
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tools.evaluate", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m tools.evaluate", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--suite", choices=("synthetic", "real"), default="synthetic")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--plot", type=Path, default=None, help="write ROC and sample PNGs here")
@@ -435,6 +504,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--data", type=Path, default=REAL_DIR, help="folder of the real clips")
+    parser.add_argument(
+        "--per-sequence",
+        action="store_true",
+        help="also print one row per sequence (the JSON always has by_sequence)",
+    )
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)
     try:
@@ -444,13 +518,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 78
     if args.suite == "real":
         if not args.data.is_dir():
-            print(f"{args.data}: no real clips here (see ../shared/data/README.md)", file=sys.stderr)
+            print(
+                f"{args.data}: no real clips here (see ../shared/data/README.md)", file=sys.stderr
+            )
             return 66
         sequences = real_sequences(args.data)
     else:
         sequences = synthetic_sequences(args.sequences, args.frames, args.width, args.height)
-    res = evaluate(sequences, cfg, sweep=K_SWEEP if args.plot else (),
-                   keep_samples=2 if args.plot else 0, progress=sys.stderr.isatty())
+    res = evaluate(
+        sequences,
+        cfg,
+        sweep=K_SWEEP if args.plot else (),
+        keep_samples=SAMPLES_PER_SEQUENCE if args.plot else 0,
+        progress=sys.stderr.isatty(),
+    )
     if args.plot:
         for p in write_plots(res, args.plot, args.suite):
             print(f"wrote {p}", file=sys.stderr)
@@ -458,7 +539,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         print(json.dumps(res, indent=2))
     else:
-        print_table(f"{args.suite} suite", res, "ego-motion" if args.suite == "synthetic" else "class")
+        print_table(
+            f"{args.suite} suite",
+            res,
+            "ego-motion" if args.suite == "synthetic" else "class",
+            per_sequence=args.per_sequence,
+        )
     return 0
 
 

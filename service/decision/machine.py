@@ -551,6 +551,10 @@ def _avoid_clear(ctx: _Ctx) -> tuple[MachineState, Commands]:
     """Path clear: stop the sidestep, hover out clear_s; no verdict (invalid frame): carry on."""
     if Event.PATH_CLEAR not in ctx.events:
         return _avoid_continue(ctx)
+    if _elapsed(ctx.s.since_s, ctx.now) < ctx.cfg.min_avoid_s:
+        # A sidestep must gain distance before it may end: right after it starts, a "clear"
+        # path is usually the track lost as the view swings, not the intruder gone.
+        return _avoid_continue(ctx)
     return _enter_hold(ctx, f"path clear, wait {ctx.cfg.clear_s:.0f}s")
 
 

@@ -1,11 +1,15 @@
 """The act stage: every command, in order, carried out on the vehicle (or logged, in dry run).
 
 The command channel never drops. ``Vehicle.execute`` reports every outcome as a result and
-bounds its own waits, so the stage only logs: a refused or unconfirmed command is a warning, a
-velocity setpoint that refreshes a running stream is DEBUG (one per frame while avoiding).
+bounds its own waits, so the stage only records and logs: the adapter logs what it sends
+(``command_sent``; the dry run ``would_send``), this stage the outcome (``command_done`` with
+``ok``, ``detail`` and how long it took, or ``command_failed`` as a warning). A velocity
+setpoint that refreshes a running stream is DEBUG: there is one per frame while avoiding.
 """
 
 from __future__ import annotations
+
+import time
 
 import structlog
 
@@ -36,7 +40,9 @@ async def run(
     """
     async for command in commands_in:
         refresh = command.kind in SETPOINT_ARGS and vehicle.streaming
+        t0 = time.monotonic()
         result = await vehicle.execute(command)
+        duration_s = round(time.monotonic() - t0, 4)
         status.last_command = command
         if result.sent:
             metrics.command_sent(command.kind.value)
@@ -61,12 +67,13 @@ async def run(
             "frame_id": command.frame_id,
             "sent": result.sent,
             "detail": result.detail,
+            "duration_s": duration_s,
         }
         if not result.ok:
             log.warning("command_failed", **fields)
         elif dry_run:
             continue
         elif refresh:
-            log.debug("command", **fields)
+            log.debug("command_done", **fields)
         else:
-            log.info("command", **fields)
+            log.info("command_done", **fields)

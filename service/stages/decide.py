@@ -115,8 +115,12 @@ async def run(
                 metrics.set_state(tr.new.value)
                 recorder.record(
                     "state",
-                    {"old": tr.old.value, "new": tr.new.value, "cause": tr.cause,
-                     "detail": tr.detail},
+                    {
+                        "old": tr.old.value,
+                        "new": tr.new.value,
+                        "cause": tr.cause,
+                        "detail": tr.detail,
+                    },
                     t=tr.t_s,
                 )
             for command in commands:

@@ -1,22 +1,33 @@
 """Block-matching optical flow by the paper's "combined method", vectorised over all blocks.
 
 The frame is cut into non-overlapping n x n blocks that cover it (the last row and column of
-blocks are padded by edge replication and weigh by the fraction of real pixels they hold). For
-each block the vector minimises the SAD between the block in the current frame and the displaced
-block in the previous frame (the paper's eq. 3). The search is hierarchical: an exhaustive search
-of a small radius on the coarsest pyramid level, then on every finer level a reduced candidate
-set (the parent's vector, the odd one out of the neighbours' vectors, the zero vector, this
-block's vector in the last frame, the global-motion prediction) and a local refinement; each
-level passes its vectors down with sub-pixel precision (a parabola through the SAD minimum), so
-that the next level starts within a pixel. On the finest level the vector is refined to
-sub-pixel precision by Lucas-Kanade steps on the block (or by a fit of the SAD minimum) and
-checked against the SAD criterion: a step that raises the block's SAD is not taken.
+blocks may be partial: they are padded by edge replication, their SADs count only their real
+pixels and they weigh by the fraction of real pixels they hold). For each block the vector
+minimises the SAD between the block in the current frame and the displaced block in the
+previous frame (the paper's eq. 3). The search is hierarchical:
+
+- the coarsest pyramid level: an exhaustive search of a small radius (whole-frame shifts);
+- every finer level: a reduced candidate set (the parent's vector; the odd one out of the
+  neighbours' vectors on intermediate levels, the zero vector on the finest; this block's
+  vector in the last frame and the global-motion prediction on the coarsest and the finest),
+  compared by SAD, and a local refinement (diamond steps to the lowest SAD);
+- sub-pixel refinement: each level hands its vectors down with sub-pixel precision (a parabola
+  through the SAD minimum), so that the next level starts within a pixel; on the finest level
+  one fetch of the previous frame at the integer vectors serves the candidates' SAD and a first
+  Lucas-Kanade step, and each further step (``refine_iterations``) starts from a bilinear
+  fetch and is checked by the SAD criterion: a step that raises the block's SAD is not taken.
+  The "parabola", "equiangular" and "none" settings instead fit the finest SAD minimum.
+
+Candidates that the search around a vector covers anyway (within the coarsest level's window,
+within a pixel of the finest level's start) cost nothing, and a candidate field that differs
+from the current one in few blocks is evaluated on just those blocks.
 
 Each block carries a weight: the smaller eigenvalue of its gradient structure tensor (texture
-in two directions; an edge alone does not fix a vector), how distinct its SAD minimum is, and
-how much of its match lies inside the previous frame (content that entered the view weighs
-nothing). Blocks that weigh little (open sky) take their vector partly from their trusted
-neighbours (a push-pull interpolation), their best estimate; their weight stays low.
+in two directions; an edge alone does not fix a vector), how distinct its SAD minimum is (the
+rise of the SAD one pixel away in the least-rising direction) and how much of its match lies
+inside the previous frame (content that entered the view weighs nothing). Blocks that weigh
+little (open sky) take their vector partly from their trusted neighbourhood (a push-pull
+interpolation): their best estimate, for the next frame's prior too; their weight stays low.
 
 Vectors say how content moved from the previous frame to the current one: a block at ``x`` in
 the current frame was at ``x - (u, v)`` in the previous one. Every step is a whole-frame OpenCV
@@ -37,6 +48,11 @@ from service.config import FlowConfig
 
 F32 = NDArray[np.float32]
 I32 = NDArray[np.int32]
+
+
+def _f32(array: object) -> F32:
+    """The float32 array OpenCV returned (its stubs say any Mat)."""
+    return np.asarray(array, dtype=np.float32)
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,23 +104,62 @@ def _grid(height: int, width: int) -> F32:
 def _block_mean(image: F32, n: int, rows: int, cols: int) -> F32:
     """Mean of every n x n block of a (rows * n, cols * n) image.
 
-    For n a power of two, a cascade of exact 2x area reductions: about half the cost of one
-    n-fold INTER_AREA resize, which OpenCV does not special-case.
+    For n a power of two, a cascade of exact halvings: a bilinear sample halfway between two
+    pixels is their mean, and OpenCV's bilinear halving costs far less than INTER_AREA (an
+    n-fold INTER_AREA resize is not special-cased either).
     """
     out = image
     if n & (n - 1) == 0:
         size = n
         while size > 1:
             size //= 2
-            out = cv2.resize(out, (cols * size, rows * size), interpolation=cv2.INTER_AREA)
+            out = _f32(cv2.resize(out, (cols * size, rows * size), interpolation=cv2.INTER_LINEAR))
     else:
-        out = cv2.resize(out, (cols, rows), interpolation=cv2.INTER_AREA)
-    return np.asarray(out, dtype=np.float32)
+        out = _f32(cv2.resize(out, (cols, rows), interpolation=cv2.INTER_AREA))
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _tiles(rows: int, cols: int, n: int, r: int, *, height: int, width: int) -> tuple[F32, F32]:
+    """Tiles of n + 2r pixels side by side, one per block: the pixel coordinates (x, y) each
+    tile pixel has at the zero vector (the block grown by r on every side), and a mask of the
+    tiles' n x n interiors that lie inside the height x width image (a memo: the shapes
+    repeat every frame)."""
+    t = n + 2 * r
+    xs = (np.arange(cols)[:, None] * n + np.arange(t)[None, :] - r).ravel().astype(np.float32)
+    ys = (np.arange(rows)[:, None] * n + np.arange(t)[None, :] - r).ravel().astype(np.float32)
+    grid = np.dstack(np.meshgrid(xs, ys))
+    inner = np.zeros(t, np.float32)
+    inner[r : r + n] = 1.0
+    in_x = np.tile(inner, cols) * (xs < width)
+    in_y = np.tile(inner, rows) * (ys < height)
+    mask = np.outer(in_y, in_x).astype(np.float32)
+    grid.flags.writeable = False
+    mask.flags.writeable = False
+    return grid, mask
+
+
+@functools.lru_cache(maxsize=16)
+def _real_mask(height: int, width: int, n: int) -> F32:
+    """For an image padded to whole n x n blocks: 1 on its real pixels, 0 on the padding (a
+    memo: the shapes repeat every frame)."""
+    rows, cols = grid_shape(height, width, n)
+    mask = np.zeros((rows * n, cols * n), np.float32)
+    mask[:height, :width] = 1.0
+    mask.flags.writeable = False
+    return mask
+
+
+@functools.lru_cache(maxsize=16)
+def _inverse_real_fraction(height: int, width: int, n: int) -> F32:
+    inv = (1.0 / _real_fraction((height, width), n)).astype(np.float32)
+    inv.flags.writeable = False
+    return inv
 
 
 def _per_pixel(field: F32, n: int) -> F32:
     """A per-block array repeated over each block's n x n pixels."""
-    return np.repeat(np.repeat(field, n, axis=0), n, axis=1)
+    return np.repeat(np.repeat(field, n, axis=1), n, axis=0)  # columns first: rows then copy whole
 
 
 class _Level:
@@ -115,100 +170,282 @@ class _Level:
         h, w = cur.shape
         self.n = n
         self.rows, self.cols = grid_shape(h, w, n)
-        hp, wp = self.rows * n, self.cols * n
+        self.hp, self.wp = self.rows * n, self.cols * n
         self.margin = margin
-        self.cur = cv2.copyMakeBorder(cur, 0, hp - h, 0, wp - w, cv2.BORDER_REPLICATE)
+        self.cur = _f32(
+            cv2.copyMakeBorder(cur, 0, self.hp - h, 0, self.wp - w, cv2.BORDER_REPLICATE)
+        )
         self.prev = prev
+        self.shape = (h, w)
+        # Partial blocks average over their real pixels only: the padding is no evidence.
+        self._inv_real = _inverse_real_fraction(h, w, n) if (h, w) != (self.hp, self.wp) else None
         self._prev_padded: F32 | None = None
+        self._still: F32 | None = None
+        self._cur_tiles: dict[int, F32] = {}
 
     def block_mean(self, image: F32) -> F32:
-        return _block_mean(image, self.n, self.rows, self.cols)
+        """Per-block means over the real pixels of one (hp, wp) image or of k of them stacked,
+        (k * hp, wp): (rows, cols) or (k, rows, cols). Overwrites the padding of ``image``."""
+        k = image.shape[0] // self.hp
+        if self._inv_real is not None:
+            h, w = self.shape
+            slabs = image.reshape(k, self.hp, self.wp)
+            slabs[:, h:, :] = 0.0
+            slabs[:, :, w:] = 0.0
+        out = _block_mean(image, self.n, k * self.rows, self.cols)
+        out = out if k == 1 else out.reshape(k, self.rows, self.cols)
+        return out if self._inv_real is None else np.asarray(out * self._inv_real, np.float32)
 
-    def sad_shift(self, dx: int, dy: int) -> F32:
-        """Mean absolute difference of every block for one global integer shift."""
+    def prev_padded(self) -> F32:
+        """The previous image grown by the search margin (edge replication, as the gathers'
+        BORDER_REPLICATE: shifts and gathers give the same numbers)."""
         if self._prev_padded is None:
-            # Edge replication, as the gathers' BORDER_REPLICATE: both give the same numbers.
             m = self.margin
             h, w = self.prev.shape
-            hp, wp = self.cur.shape
-            self._prev_padded = cv2.copyMakeBorder(
-                self.prev, m, m + hp - h, m, m + wp - w, cv2.BORDER_REPLICATE
+            self._prev_padded = _f32(
+                cv2.copyMakeBorder(
+                    self.prev, m, m + self.hp - h, m, m + self.wp - w, cv2.BORDER_REPLICATE
+                )
             )
-        m = self.margin
-        hp, wp = self.cur.shape
-        prev = self._prev_padded[m - dy : m - dy + hp, m - dx : m - dx + wp]
-        return self.block_mean(cv2.absdiff(self.cur, prev))
+        return self._prev_padded
+
+    def still(self) -> F32:
+        """The previous image at the zero vector, padded to whole blocks like ``cur``."""
+        if self._still is None:
+            h, w = self.prev.shape
+            self._still = (
+                self.prev
+                if (h, w) == (self.hp, self.wp)
+                else _f32(
+                    cv2.copyMakeBorder(
+                        self.prev, 0, self.hp - h, 0, self.wp - w, cv2.BORDER_REPLICATE
+                    )
+                )
+            )
+        return self._still
+
+    def sad_shifts(self, offsets: list[tuple[int, int]], source: F32 | None = None) -> F32:
+        """(k, rows, cols) mean absolute difference of every block for k global integer shifts
+        of ``source`` (default the previous image) grown by the margin.
+
+        The k difference images go into one stacked buffer and are averaged in one pass.
+        """
+        src = self.prev_padded() if source is None else source
+        m = (src.shape[0] - self.hp) // 2 if source is not None else self.margin
+        hp, wp = self.hp, self.wp
+        buf = np.empty((len(offsets) * hp, wp), np.float32)
+        for k, (dx, dy) in enumerate(offsets):
+            cv2.absdiff(
+                self.cur,
+                src[m - dy : m - dy + hp, m - dx : m - dx + wp],
+                dst=buf[k * hp : (k + 1) * hp],
+            )
+        return np.asarray(self.block_mean(buf), np.float32).reshape(
+            len(offsets), self.rows, self.cols
+        )
+
+    def sads_around(self, vec: I32, offsets: list[tuple[int, int]], r: int = 1) -> F32:
+        """(k, rows, cols) SAD of every block at its vector plus each offset (|dx|, |dy| <= r).
+
+        Exact, with one gather: each block's match grown by r pixels is fetched into a tile of
+        its own (tiles of n + 2r side by side), so an offset is a shift inside every tile; the
+        current blocks sit in the tiles' interiors and a mask keeps only those pixels. Cheaper
+        than a gather per offset once there are more than two.
+        """
+        n, t = self.n, self.n + 2 * r
+        grid, mask = _tiles(self.rows, self.cols, n, r, height=self.shape[0], width=self.shape[1])
+        source = cv2.subtract(grid, _per_pixel(vec.astype(np.float32), t))
+        fetched = cv2.remap(
+            self.prev, source, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
+        )
+        padded = cv2.copyMakeBorder(fetched, r, r, r, r, cv2.BORDER_REPLICATE)
+        cur = self._cur_tiles.get(r)
+        if cur is None:
+            cur = np.zeros(mask.shape, np.float32)
+            cur.reshape(self.rows, t, self.cols, t)[:, r : r + n, :, r : r + n] = self.cur.reshape(
+                self.rows, n, self.cols, n
+            )
+            self._cur_tiles[r] = cur
+        ht, wt = mask.shape
+        buf = np.empty((len(offsets) * ht, wt), np.float32)
+        for k, (dx, dy) in enumerate(offsets):
+            out = buf[k * ht : (k + 1) * ht]
+            cv2.absdiff(cur, padded[r - dy : r - dy + ht, r - dx : r - dx + wt], dst=out)
+            cv2.multiply(out, mask, dst=out)
+        sums = cv2.resize(
+            buf, (self.cols, len(offsets) * self.rows), interpolation=cv2.INTER_AREA
+        ).reshape(len(offsets), self.rows, self.cols)
+        scale = np.float32(t * t / (n * n))
+        if self._inv_real is not None:
+            return np.asarray(sums * (scale * self._inv_real), np.float32)
+        return np.asarray(sums * scale, np.float32)
 
     def warp(self, field: F32, interpolation: int = cv2.INTER_NEAREST) -> F32:
         """The previous image fetched at each block's vector (integer or, linearly, sub-pixel)."""
-        hp, wp = self.cur.shape
-        source = cv2.subtract(_grid(hp, wp), _per_pixel(field.astype(np.float32), self.n))
+        source = cv2.subtract(_grid(self.hp, self.wp), _per_pixel(field.astype(np.float32), self.n))
         return np.asarray(
             cv2.remap(self.prev, source, None, interpolation, borderMode=cv2.BORDER_REPLICATE),
             np.float32,
         )
 
     def sad_of(self, warped: F32) -> F32:
-        return self.block_mean(cv2.absdiff(self.cur, warped))
+        return self.block_mean(_f32(cv2.absdiff(self.cur, warped)))
 
-    def sad_fields(self, fields: list[I32]) -> list[F32]:
+    def fetch_blocks(self, vecs: I32, cells: NDArray[np.intp]) -> F32:
+        """(k, n, n) the previous image at a few blocks' (flat indices ``cells``) own integer
+        (k, 2) vectors: one small gather of just those blocks, side by side in a strip."""
+        n, k = self.n, len(cells)
+        r, c = np.divmod(cells, self.cols)
+        steps = np.arange(n, dtype=np.float32)
+        xs = (c * n - vecs[:, 0]).astype(np.float32)[:, None, None] + steps[None, None, :]
+        ys = (r * n - vecs[:, 1]).astype(np.float32)[:, None, None] + steps[None, :, None]
+        map_x = np.broadcast_to(xs, (k, n, n)).transpose(1, 0, 2).reshape(n, k * n)
+        map_y = np.broadcast_to(ys, (k, n, n)).transpose(1, 0, 2).reshape(n, k * n)
+        fetched = cv2.remap(
+            self.prev, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
+        )
+        return _f32(fetched).reshape(n, k, n).transpose(1, 0, 2)
+
+    def blocks_of(self, image: F32, cells: NDArray[np.intp]) -> F32:
+        """(k, n, n) view-copy of a few blocks of a (hp, wp) image."""
+        r, c = np.divmod(cells, self.cols)
+        return _f32(image.reshape(self.rows, self.n, self.cols, self.n)[r, :, c, :])
+
+    def sad_blocks(self, vecs: I32, cells: NDArray[np.intp]) -> F32:
+        """SAD of a few blocks at their own vectors (see ``fetch_blocks``)."""
+        diff = np.abs(self.blocks_of(self.cur, cells) - self.fetch_blocks(vecs, cells))
+        if self._inv_real is None:
+            return _f32(diff.mean(axis=(1, 2)))
+        real = self.blocks_of(_real_mask(*self.shape, self.n), cells)
+        return _f32((diff * real).mean(axis=(1, 2)) * self._inv_real.ravel()[cells])
+
+    def sad_fields(self, fields: list[I32], reference: tuple[I32, F32] | None = None) -> list[F32]:
         """SAD of every block at its vector, for each of several (rows, cols, 2) vector fields.
 
-        Two ways to the same numbers, whichever is cheaper: one whole-frame shift per distinct
-        vector in all the fields (a pan has few), or one per-block gather (remap) per field
-        (a zoom has many distinct vectors).
+        Two ways to the same numbers, whichever is cheaper: a whole-frame shift per distinct
+        vector (a pan, or the zero field, has few; one shift serves every field that holds the
+        vector), or one per-block gather (remap) per field (a zoom has many distinct vectors).
+        With a ``reference`` field and its SADs, blocks where a field repeats the reference
+        cost nothing (a neighbour's vector inside a smooth field).
         """
         if not fields:
             return []
-        stacked = np.stack(fields)  # (m, rows, cols, 2)
-        span = 2 * self.margin + 1
-        codes = (stacked[..., 1] + self.margin) * span + (stacked[..., 0] + self.margin)
-        present = np.flatnonzero(np.bincount(codes.ravel(), minlength=span * span))
-        if len(present) * _SHIFT_COST > len(fields) * _GATHER_COST:
-            return [self.sad_of(self.warp(f.astype(np.float32))) for f in fields]
-        index = np.zeros(span * span, np.intp)
-        index[present] = np.arange(len(present))
-        sads = np.empty((len(present), self.rows * self.cols), np.float32)
-        for k, code in enumerate(present.tolist()):
-            dy, dx = divmod(code, span)
-            sads[k] = self.sad_shift(dx - self.margin, dy - self.margin).ravel()
         cells = np.arange(self.rows * self.cols)
-        picked = sads[index[codes.reshape(len(fields), -1)], cells[None, :]]
-        return list(picked.reshape(len(fields), self.rows, self.cols))
+        if reference is not None:
+            lives = [np.flatnonzero(_differs(f, reference[0])) for f in fields]
+            if sum(len(live) for live in lives) <= _SPARSE * len(cells):
+                # Few blocks differ from the reference: fetch just those.
+                sparse = []
+                for f, live in zip(fields, lives, strict=True):
+                    sad = reference[1].ravel().copy()
+                    sad[live] = self.sad_blocks(f.reshape(-1, 2)[live], live)
+                    sparse.append(sad.reshape(self.rows, self.cols))
+                return sparse
+        span = 2 * self.margin + 1
+        codes, where, present = [], [], []
+        for f in fields:
+            code = ((f[..., 1] + self.margin) * span + (f[..., 0] + self.margin)).ravel()
+            live = cells if reference is None else np.flatnonzero(_differs(f, reference[0]))
+            codes.append(code)
+            where.append(live)
+            present.append(np.bincount(code[live], minlength=span * span).astype(bool))
+        # Per field, the cheaper way given the shifts already chosen; or shifts for all.
+        covered = np.zeros(span * span, bool)
+        by_shift: list[int] = []
+        for i in sorted(range(len(fields)), key=lambda i: int(present[i].sum())):
+            new = present[i] & ~covered
+            if int(new.sum()) * _SHIFT_COST <= _GATHER_COST:
+                covered |= new
+                by_shift.append(i)
+        union = np.logical_or.reduce(present)
+        greedy = int(covered.sum()) * _SHIFT_COST + (len(fields) - len(by_shift)) * _GATHER_COST
+        if int(union.sum()) * _SHIFT_COST < greedy:
+            covered, by_shift = union, list(range(len(fields)))
+        out: list[F32] = [np.empty(0, np.float32)] * len(fields)
+        chosen = np.flatnonzero(covered)
+        if len(chosen):
+            index = np.zeros(span * span, np.intp)
+            index[chosen] = np.arange(len(chosen))
+            dy, dx = np.divmod(chosen, span)
+            offsets = list(
+                zip((dx - self.margin).tolist(), (dy - self.margin).tolist(), strict=True)
+            )
+            sads = self.sad_shifts(offsets).reshape(len(chosen), -1)
+        for i, f in enumerate(fields):
+            if i not in by_shift:
+                out[i] = self.sad_of(self.warp(f.astype(np.float32)))
+                continue
+            if reference is None:
+                out[i] = sads[index[codes[i]], cells].reshape(self.rows, self.cols)
+                continue
+            base = reference[1].ravel().copy()
+            live = where[i]
+            base[live] = sads[index[codes[i][live]], live]
+            out[i] = base.reshape(self.rows, self.cols)
+        return out
 
 
 # Relative cost of one whole-frame shift (absdiff + block mean) against one per-block gather
 # (map + remap + absdiff + block mean), measured with OpenCV on one core.
 _SHIFT_COST = 1.0
 _GATHER_COST = 5.0
+_SPARSE = 0.3  # fraction of the blocks below which a few-block gather beats whole frames
 _DIAMOND = ((1, 0), (-1, 0), (0, 1), (0, -1))  # +u, -u, +v, -v
 
 
-def _clamp(vec: NDArray[np.integer], limit: int) -> I32:
-    return np.clip(vec, -limit, limit).astype(np.int32)
+def _clamp(vec: NDArray[np.generic], limit: int) -> I32:
+    return np.asarray(np.minimum(np.maximum(vec, -limit), limit), dtype=np.int32)
 
 
-def _resample_grid(field: NDArray[np.generic], rows: int, cols: int) -> NDArray[np.generic]:
-    """Nearest-block resampling of a (r, c, 2) per-block field onto a rows x cols grid."""
+def _differs(a: NDArray[np.generic], b: NDArray[np.generic]) -> NDArray[np.bool_]:
+    """Per block, whether two (rows, cols, 2) fields differ (numpy's reductions over a last
+    axis of two cost ten times this on block grids)."""
+    return np.asarray((a[..., 0] != b[..., 0]) | (a[..., 1] != b[..., 1]))
+
+
+def _chebyshev(a: I32, b: I32) -> I32:
+    """Per block, max(|du|, |dv|) between two (rows, cols, 2) fields."""
+    return np.asarray(
+        np.maximum(np.abs(a[..., 0] - b[..., 0]), np.abs(a[..., 1] - b[..., 1])), np.int32
+    )
+
+
+def _resample_grid(field: F32, rows: int, cols: int) -> F32:
+    """Nearest-block resampling of a (r, c, 2) per-block field onto a rows x cols grid (the
+    parent of block r on the next coarser level is block r // 2)."""
+    if field.shape[:2] == (rows, cols):
+        return field
     r_idx = np.minimum((np.arange(rows) * field.shape[0]) // rows, field.shape[0] - 1)
     c_idx = np.minimum((np.arange(cols) * field.shape[1]) // cols, field.shape[1] - 1)
-    return field[r_idx[:, None], c_idx[None, :]]
+    return _f32(field[r_idx[:, None], c_idx[None, :]])
+
+
+def _beyond(field: I32, centre: I32, reach: int, otherwise: I32) -> I32:
+    """``field`` where it lies more than ``reach`` pixels (Chebyshev) from ``centre``, else
+    ``otherwise``: candidates that a search around ``centre`` covers cost nothing then."""
+    far = _chebyshev(field, centre) > reach
+    return np.asarray(np.where(far[..., None], field, otherwise), np.int32)
 
 
 def _odd_neighbour(vec: I32) -> I32:
-    """Per block, the 4-neighbour vector most different from its own (itself in a smooth field).
+    """Per block, the 4-neighbour vector most different from its own, where it differs by more
+    than the local refinement's pixel (elsewhere the block's own vector).
 
     One candidate field instead of four: inside a smooth field the neighbours repeat the
-    block's own vector and cost nothing to skip; at a motion boundary the odd one out is the
-    one worth trying.
+    block's own vector, or differ by a pixel that the refinement looks at anyway, and cost
+    nothing to skip; at a motion boundary the odd one out is the one worth trying.
     """
-    padded = np.pad(vec, ((1, 1), (1, 1), (0, 0)), mode="edge")
-    neighbours = np.stack(
-        [padded[:-2, 1:-1], padded[2:, 1:-1], padded[1:-1, :-2], padded[1:-1, 2:]]
-    )
-    dist = np.abs(neighbours - vec[None]).sum(axis=-1)
-    pick = dist.argmax(axis=0)
-    return np.take_along_axis(neighbours, pick[None, ..., None], axis=0)[0]
+    rows, cols = vec.shape[:2]
+    padded = np.asarray(cv2.copyMakeBorder(vec, 1, 1, 1, 1, cv2.BORDER_REPLICATE), np.int32)
+    best = vec.copy()
+    best_d = np.ones((rows, cols), np.int32)
+    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        nb = padded[1 + dy : 1 + dy + rows, 1 + dx : 1 + dx + cols]
+        d = _chebyshev(nb, vec)
+        more = d > best_d
+        np.copyto(best_d, d, where=more)
+        np.copyto(best, nb, where=more[..., None])
+    return best
 
 
 def _fit_offset(minus: F32, centre: F32, plus: F32, method: str) -> F32:
@@ -236,20 +473,18 @@ def _select(best_vec: I32, best_sad: F32, fields: list[I32], sads: list[F32]) ->
     """Keep, per block, the field vector with the lowest SAD (in place)."""
     for cand, sad in zip(fields, sads, strict=True):
         better = sad < best_sad
-        best_sad[better] = sad[better]
-        best_vec[better] = cand[better]
+        np.copyto(best_sad, sad, where=better)
+        np.copyto(best_vec, cand, where=better[..., None])
 
 
 def _exhaustive(lv: _Level, radius: int) -> tuple[I32, F32, F32]:
     """Best integer vector of every block within ``radius`` (whole-frame shifts), its SAD and
     the sub-pixel vector from parabolas through the SAD surface around it."""
     side = 2 * radius + 1
-    sads = np.empty((side * side, lv.rows, lv.cols), np.float32)
-    for k in range(side * side):
-        dy, dx = divmod(k, side)
-        sads[k] = lv.sad_shift(dx - radius, dy - radius)
+    offsets = [(k % side - radius, k // side - radius) for k in range(side * side)]
+    sads = lv.sad_shifts(offsets)
     arg = sads.argmin(axis=0)
-    best = np.take_along_axis(sads, arg[None], axis=0)[0]
+    best = sads.min(axis=0)
     ay, ax = np.divmod(arg, side)
     vec = np.stack([ax - radius, ay - radius], axis=-1).astype(np.int32)
     flat = sads.reshape(side * side, -1)
@@ -269,24 +504,43 @@ def _exhaustive(lv: _Level, radius: int) -> tuple[I32, F32, F32]:
 
 
 def _diamond(
-    lv: _Level, vec: I32, sad: F32, steps: int, limit: int
+    lv: _Level,
+    vec: I32,
+    steps: int,
+    limit: int,
+    alternatives: list[I32] | None = None,
 ) -> tuple[I32, F32, list[F32], NDArray[np.bool_]]:
     """Local refinement: up to ``steps`` moves to the lowest SAD of the 4-neighbour diamond.
 
-    Returns the vectors, their SAD, the diamond's SADs of the last look and which blocks that
-    look left in place (for those the diamond surrounds the final vector).
+    The first look also gives the SAD at ``vec`` itself, against which the ``alternatives``
+    compete; a block that an alternative wins takes it unrefined. Returns the vectors, their
+    SAD, the diamond's SADs of the last look and which blocks that look left in place (for
+    those the diamond surrounds the final vector).
     """
-    side: list[F32] = []
-    settled = np.zeros(vec.shape[:2], bool)
-    for _ in range(steps):
-        side = lv.sad_fields([_clamp(vec + np.int32(d), limit) for d in _DIAMOND])
+    offsets = [(0, 0), *_DIAMOND]
+    around = lv.sads_around(vec, offsets)
+    sad = around[0]
+    vec = vec.copy()
+    frozen = np.zeros(sad.shape, bool)
+    if alternatives:
+        before = vec.copy()
+        _select(vec, sad, alternatives, lv.sad_fields(alternatives, (before, around[0].copy())))
+        frozen = _differs(vec, before)
+    settled = np.ones(sad.shape, bool)
+    side = list(around[1:])
+    for step in range(steps):
+        if step > 0:
+            around = lv.sads_around(vec, offsets)
+            side = list(around[1:])
         stack = np.stack([sad, *side])
+        stack[1:, frozen] = np.inf
         arg = stack.argmin(axis=0)
-        settled = arg == 0
-        if settled.all():
+        settled = (arg == 0) & ~frozen
+        if not arg.any():
             break
         vec = _clamp(vec + np.array([(0, 0), *_DIAMOND], np.int32)[arg], limit)
         sad = stack.min(axis=0)
+        frozen = np.zeros(sad.shape, bool)
     return vec, sad, side, settled
 
 
@@ -321,26 +575,28 @@ class _Tensor:
         """
         half_tr = 0.5 * (self.sxx + self.syy)
         disc = np.sqrt(np.maximum(0.25 * (self.sxx - self.syy) ** 2 + self.sxy**2, 0.0))
-        return np.maximum(half_tr - disc, 0.0).astype(np.float32)
+        return _f32(np.maximum(half_tr - disc, 0.0))
 
 
 def _gradients(image: F32) -> tuple[F32, F32]:
     """Sobel gradients in grey levels per pixel."""
-    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    gx = _f32(cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=0.125))
+    gy = _f32(cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=0.125))
     return gx, gy
 
 
 def _tensor(lv: _Level, gx: F32, gy: F32) -> _Tensor:
-    return _Tensor(
-        lv.block_mean(cv2.multiply(gx, gx)),
-        lv.block_mean(cv2.multiply(gx, gy)),
-        lv.block_mean(cv2.multiply(gy, gy)),
-    )
+    hp = lv.hp
+    buf = np.empty((3 * hp, lv.wp), np.float32)
+    cv2.multiply(gx, gx, dst=buf[:hp])
+    cv2.multiply(gx, gy, dst=buf[hp : 2 * hp])
+    cv2.multiply(gy, gy, dst=buf[2 * hp :])
+    sxx, sxy, syy = lv.block_mean(buf)
+    return _Tensor(sxx, sxy, syy)
 
 
 def _lk_step(
-    lv: _Level, gx: F32, gy: F32, t: _Tensor, warped: F32, ridge: float, clip: float
+    lv: _Level, gx: F32, gy: F32, t: _Tensor, warped: F32, *, ridge: float, clip: float
 ) -> tuple[F32, F32]:
     """One Lucas-Kanade step per block: the offset that explains what is left of the
     difference between the block and its match through the block's gradients.
@@ -349,8 +605,10 @@ def _lk_step(
     block, the step stays put instead of amplifying noise.
     """
     dt = cv2.subtract(lv.cur, warped)
-    bx = lv.block_mean(cv2.multiply(gx, dt))
-    by = lv.block_mean(cv2.multiply(gy, dt))
+    buf = np.empty((2 * lv.hp, lv.wp), np.float32)
+    cv2.multiply(gx, dt, dst=buf[: lv.hp])
+    cv2.multiply(gy, dt, dst=buf[lv.hp :])
+    bx, by = lv.block_mean(buf)
     a = t.sxx + ridge
     c = t.syy + ridge
     det = a * c - t.sxy * t.sxy
@@ -367,139 +625,219 @@ def _shifted_sads(lv: _Level, warped: F32) -> list[F32]:
     borrows the neighbour's vector (the same in a smooth field). Four whole-frame passes
     instead of four per-block gathers; it serves the distinctness weight and the SAD check.
     """
-    padded = cv2.copyMakeBorder(warped, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
-    hp, wp = warped.shape
-    out = []
-    for dx, dy in _DIAMOND:
-        moved = padded[1 - dy : 1 - dy + hp, 1 - dx : 1 - dx + wp]
-        out.append(lv.sad_of(moved))
-    return out
+    padded = _f32(cv2.copyMakeBorder(warped, 1, 1, 1, 1, cv2.BORDER_REPLICATE))
+    return list(lv.sad_shifts(list(_DIAMOND), padded))
 
 
-def _coverage(shape: tuple[int, int], n: int, u: F32, v: F32) -> F32:
-    """Fraction of each block whose pixels, and whose match in the previous frame, are real.
+@functools.lru_cache(maxsize=16)
+def _block_bounds(height: int, width: int, n: int) -> tuple[F32, F32, F32, F32]:
+    """Each block's real extent: x0, x1 of every column (1, cols) and y0, y1 of every row
+    (rows, 1), in pixels (a memo: the shapes repeat)."""
+    rows, cols = grid_shape(height, width, n)
+    x0 = (np.arange(cols, dtype=np.float32) * n)[None, :]
+    y0 = (np.arange(rows, dtype=np.float32) * n)[:, None]
+    bounds = (x0, np.minimum(x0 + n, width), y0, np.minimum(y0 + n, height))
+    for b in bounds:
+        b.flags.writeable = False
+    return bounds
 
-    Edge replication pads the last blocks and whatever a vector fetches from outside the
-    previous frame; neither is evidence of motion (content entering the view is not an object).
+
+@functools.lru_cache(maxsize=16)
+def _real_fraction(shape: tuple[int, int], n: int) -> F32:
+    """(rows, cols) fraction of each block's pixels inside the image (the last row and column
+    of blocks are padded by edge replication when the size is not a multiple of n)."""
+    x0, x1, y0, y1 = _block_bounds(*shape, n)
+    frac = _f32((y1 - y0) * (x1 - x0) / float(n * n))
+    frac.flags.writeable = False
+    return frac
+
+
+def _match_inside(shape: tuple[int, int], n: int, u: F32, v: F32) -> F32:
+    """Fraction of each block's real pixels whose match in the previous frame is inside it.
+
+    Whatever a vector fetches from outside the previous frame is edge replication, no evidence
+    of motion: a block whose content entered the view has no match. ``u`` and ``v`` may carry
+    leading axes (several fields at once).
     """
     h, w = shape
-    rows, cols = u.shape
-    x0 = (np.arange(cols) * n)[None, :].astype(np.float32)
-    y0 = (np.arange(rows) * n)[:, None].astype(np.float32)
-    x1 = np.minimum(x0 + n, w)
-    y1 = np.minimum(y0 + n, h)
-    sx0, sx1 = np.maximum(x0 - u, 0.0), np.minimum(x1 - u, w)
-    sy0, sy1 = np.maximum(y0 - v, 0.0), np.minimum(y1 - v, h)
-    inside = np.clip(sx1 - sx0, 0.0, None) * np.clip(sy1 - sy0, 0.0, None)
-    return (inside / float(n * n)).astype(np.float32)
+    x0, x1, y0, y1 = _block_bounds(h, w, n)
+    # Overlap of [x0, x1) - u with [0, w), and the same in y, over the block's real area.
+    wide = np.minimum(x1 - u, w) - np.maximum(x0 - u, 0.0)
+    tall = np.minimum(y1 - v, h) - np.maximum(y0 - v, 0.0)
+    return _f32(np.maximum(wide, 0.0) * np.maximum(tall, 0.0) / ((x1 - x0) * (y1 - y0)))
 
 
-def _coverage_weight(coverage: F32) -> F32:
-    """Full weight for a whole block, none once half of it is replicated or new content."""
-    return np.clip(2.0 * coverage - 1.0, 0.0, 1.0).astype(np.float32)
+def _inside_weight(inside: F32) -> F32:
+    """Full weight for a match wholly inside the previous frame, none once half of it is not."""
+    return _f32(np.clip(2.0 * inside - 1.0, 0.0, 1.0))
 
 
-def _push_pull(u: F32, v: F32, conf: F32) -> tuple[F32, F32]:
+def _push_pull(u: F32, v: F32, conf: F32) -> tuple[F32, F32, F32]:
     """Each block's vector as its trusted neighbourhood sees it: confidence-weighted means
     over a pyramid of ever larger neighbourhoods, the finest one with enough trust winning.
+
+    Also returns the support of that estimate in [0, 1]: near 0 where no neighbourhood, up
+    to the whole frame, holds a trusted block.
     """
     planes = cv2.merge([conf * u, conf * v, conf])
     pyramid = [planes]
-    while min(pyramid[-1].shape[:2]) > 1:
+    while min(pyramid[-1].shape[:2]) > 2:
         pyramid.append(cv2.pyrDown(pyramid[-1]))
-    est = np.zeros((*pyramid[-1].shape[:2], 2), np.float32)
+    est: F32 | None = None
+    support: F32 | None = None
     for level in reversed(pyramid):
-        if est.shape[:2] != level.shape[:2]:
-            est = cv2.resize(est, level.shape[1::-1], interpolation=cv2.INTER_LINEAR)
         wsum = level[..., 2:3]
-        local = level[..., :2] / np.maximum(wsum, 1e-6)
-        trust = wsum / (wsum + _FILL_TRUST)
-        est = (trust * local + (1.0 - trust) * est).astype(np.float32)
-    return est[..., 0], est[..., 1]
+        seen = wsum / (wsum + _SUPPORT_TRUST)
+        if est is None or support is None:  # the coarsest: the weighted means
+            est = _f32(level[..., :2] / np.maximum(wsum, 1e-6))
+            support = seen
+            continue
+        size = level.shape[1::-1]
+        up = cv2.resize(est, size, interpolation=cv2.INTER_LINEAR)
+        up_support = cv2.resize(support, size, interpolation=cv2.INTER_LINEAR)[..., None]
+        # trust * local mean + (1 - trust) * coarser estimate, trust = wsum / (wsum + T)
+        est = _f32((level[..., :2] + _FILL_TRUST * up) / (wsum + _FILL_TRUST))
+        support = _f32(seen + (1.0 - seen) * up_support)
+    assert est is not None
+    assert support is not None
+    return est[..., 0], est[..., 1], support[..., 0]
 
 
 _FILL_TRUST = 0.05  # mean weight over a neighbourhood at which its own mean counts half
+_SUPPORT_TRUST = 0.002  # mean weight over a neighbourhood that supports a fill half
 _RIDGE = 0.05  # grey^2/px^2 on the tensor's diagonal in the Lucas-Kanade steps
-_FIRST_STEP_CLIP = 1.5  # px: an integer match is within a pixel; more is a failed step
+_FIRST_STEP_CLIP = 1.5  # px: the integer start is within a pixel; more is a failed step
 _LATER_STEP_CLIP = 0.5
 
 
 def _refine_gradient(
-    lv: _Level, vec: I32, sad: F32, steps: int
+    lv: _Level, start: F32, sad: F32, warped: F32, steps: int
 ) -> tuple[F32, F32, list[F32], _Tensor]:
-    """Lucas-Kanade refinement from the integer SAD match, checked by the SAD criterion.
+    """Lucas-Kanade refinement from the SAD match, checked by the SAD criterion.
 
-    The first step starts from the integer match; each further one from a bilinear warp at
-    the last estimate, and where that warp's SAD is not below the integer match's the block
-    goes back to its integer vector. Returns the sub-pixel vectors, the SAD of the last warp,
-    the SADs one pixel around it and the block's structure tensor.
+    ``warped`` is the previous image fetched at ``start`` and ``sad`` its SAD. Each further
+    step starts from a bilinear warp at the last estimate, and where that warp's SAD is not
+    below the start's the block goes back to its start. Returns the sub-pixel vectors, the
+    SAD of the last warp, the SADs one pixel around it and the block's structure tensor.
     """
     gx, gy = _gradients(lv.cur)
     tensor = _tensor(lv, gx, gy)
-    warped = lv.warp(vec.astype(np.float32))
     centre = sad
-    sub = vec.astype(np.float32)
+    sub = start.copy()
+    worse = np.zeros(sad.shape, bool)
     for step in range(steps):
         if step > 0:
             warped = lv.warp(sub, cv2.INTER_LINEAR)
             centre = lv.sad_of(warped)
             worse = centre > sad
-            sub[worse] = vec[worse]
+            sub[worse] = start[worse]
             centre = np.minimum(centre, sad)
-        du, dv = _lk_step(
-            lv, gx, gy, tensor, warped, _RIDGE, _FIRST_STEP_CLIP if step == 0 else _LATER_STEP_CLIP
-        )
-        if step > 0:
-            du[worse] = 0.0
-            dv[worse] = 0.0
+        clip = _FIRST_STEP_CLIP if step == 0 else _LATER_STEP_CLIP
+        du, dv = _lk_step(lv, gx, gy, tensor, warped, ridge=_RIDGE, clip=clip)
+        du[worse] = 0.0
+        dv[worse] = 0.0
         sub[..., 0] += du
         sub[..., 1] += dv
     return sub, centre, _shifted_sads(lv, warped), tensor
 
 
+def _alternative_sads(lv: _Level, vec: I32, sad: F32, alternatives: list[I32]) -> list[F32]:
+    """SADs of the finest level's alternative fields; the zero field straight from ``still``."""
+    out = []
+    for f in alternatives:
+        if not f.any():
+            out.append(lv.sad_of(lv.still()))
+        else:
+            out.append(lv.sad_fields([f], (vec, sad))[0])
+    return out
+
+
+def _rewarp(lv: _Level, warped: F32, field: F32, won: NDArray[np.bool_]) -> F32:
+    """The previous image fetched at ``field``, from the fetch that the blocks ``won`` by an
+    (integer) alternative differ from: those blocks take their pixels from the previous image
+    itself if they all took the zero vector, else from a fetch of just those blocks."""
+    if not won.any():
+        return warped
+    if _differs(field, np.zeros_like(field))[won].any():
+        cells = np.flatnonzero(won)
+        r, c = np.divmod(cells, lv.cols)
+        tiles = lv.fetch_blocks(field.reshape(-1, 2)[cells].astype(np.int32), cells)
+        out = warped.copy()
+        out.reshape(lv.rows, lv.n, lv.cols, lv.n)[r, :, c, :] = tiles
+        return out
+    mask = _per_pixel(won.astype(np.uint8), lv.n)
+    return _f32(cv2.copyTo(lv.still(), mask, warped))
+
+
 def _finest(
-    lv: _Level, vec: I32, sad: F32, cfg: FlowConfig, shape: tuple[int, int], limit: int
+    lv: _Level,
+    vec: I32,
+    alternatives: list[I32],
+    cfg: FlowConfig,
+    *,
+    shape: tuple[int, int],
+    limit: int,
 ) -> BlockFlow:
-    """Sub-pixel vectors and weights on the finest level."""
+    """The candidates, sub-pixel vectors and weights on the finest level."""
     if cfg.subpixel == "gradient":
-        sub, centre, side, tensor = _refine_gradient(lv, vec, sad, cfg.refine_iterations)
+        # The fetch at the parent's (integer) vectors serves its SAD and the first LK step.
+        warped = lv.warp(vec.astype(np.float32))
+        sad = lv.sad_of(warped)
+        best = vec.copy()
+        _select(best, sad, alternatives, _alternative_sads(lv, vec, sad, alternatives))
+        warped = _rewarp(lv, warped, best.astype(np.float32), _differs(best, vec))
+        sub, centre, side, tensor = _refine_gradient(
+            lv, best.astype(np.float32), sad, warped, cfg.refine_iterations
+        )
     else:
-        vec, centre, side, settled = _diamond(lv, vec, sad, cfg.refine_iterations, limit)
+        vec, centre, side, settled = _diamond(lv, vec, cfg.refine_iterations, limit, alternatives)
         if not settled.all():  # the last step moved: the fit needs the diamond around it
-            side = lv.sad_fields([_clamp(vec + np.int32(d), limit) for d in _DIAMOND])
+            side = list(lv.sads_around(vec, list(_DIAMOND)))
         if cfg.subpixel == "none":
             sub = vec.astype(np.float32)
         else:
             sub = _subpixel_from_diamond(vec, centre, side, np.ones_like(settled), cfg.subpixel)
         tensor = _tensor(lv, *_gradients(lv.cur))
-    lowest_side = np.minimum(np.minimum(side[0], side[1]), np.minimum(side[2], side[3]))
-    # Distinctness: how much the SAD rises around the minimum in the least-rising direction
-    # (an edge only rises across itself: the aperture problem shows up as a small rise).
-    # A block whose minimum lies off its vector (a neighbour one pixel away is lower) is a
-    # poor match: it weighs by how much higher it is.
-    rise = lowest_side - centre
-    w_dist = np.where(
-        rise >= 0.0,
-        rise / (rise + cfg.distinct_floor),
-        0.0,
-    )
+    return _weigh(sub, centre, side, tensor, cfg, shape=shape, n=lv.n)
+
+
+def _weigh(
+    sub: F32,
+    centre: F32,
+    side: list[F32],
+    tensor: _Tensor,
+    cfg: FlowConfig,
+    *,
+    shape: tuple[int, int],
+    n: int,
+) -> BlockFlow:
+    """Weights of the finest level's vectors, and the fill of the blocks that weigh little."""
+    # Texture: the smaller eigenvalue of the structure tensor (an edge has one large one).
     lam = tensor.lambda_min
     w_tex = lam / (lam + cfg.texture_floor**2)
-    n = lv.n
+    # Distinctness: how much the SAD rises around the minimum in the least-rising direction
+    # (an edge only rises across itself). A block with a neighbour one pixel away lower than
+    # its own vector is no minimum: it weighs nothing.
+    lowest = np.minimum(np.minimum(side[0], side[1]), np.minimum(side[2], side[3]))
+    rise = np.maximum(lowest - centre, 0.0)
+    w_dist = rise / (rise + cfg.distinct_floor)
+    conf = w_tex * w_dist * _real_fraction(shape, n)
     u, v = sub[..., 0], sub[..., 1]
-    conf = w_tex * w_dist
-    cov = _coverage_weight(_coverage(shape, n, u, v))
-    fu, fv = _push_pull(u, v, conf * cov)
-    keep = np.clip(conf * cov / cfg.fill_below, 0.0, 1.0) if cfg.fill_below > 0 else 1.0
-    u = keep * u + (1.0 - keep) * fu
-    v = keep * v + (1.0 - keep) * fv
-    # Coverage from the neighbourhood's vector too: a block of new content can match anything.
-    cov = np.minimum(_coverage_weight(_coverage(shape, n, u, v)), _coverage_weight(
-        _coverage(shape, n, fu, fv)))
+    own = conf * _inside_weight(_match_inside(shape, n, u, v))
+    if cfg.fill_below > 0:
+        fu, fv, support = _push_pull(u, v, _f32(own))
+        # Where no neighbourhood is trusted either (a frame of sky), the block keeps its own.
+        keep = np.maximum(np.minimum(own * (1.0 / cfg.fill_below), 1.0), 1.0 - support)
+        u = fu + keep * (u - fu)
+        v = fv + keep * (v - fv)
+        # New content can match anything: judge it by the neighbourhood's vector as well.
+        inside = _match_inside(shape, n, np.stack([u, fu]), np.stack([v, fv])).min(axis=0)
+    else:
+        inside = _match_inside(shape, n, u, v)
     return BlockFlow(
         u=np.asarray(u, np.float32),
         v=np.asarray(v, np.float32),
-        weight=np.asarray(conf * cov, np.float32),
+        weight=np.asarray(conf * _inside_weight(inside), np.float32),
         sad=np.asarray(centre, np.float32),
         block_px=n,
         shape=shape,
@@ -510,8 +848,11 @@ def _finest(
 
 
 def _check_image(name: str, image: object) -> F32:
+    # ValueError, not TypeError, for every bad input: one exception for callers to catch.
     if not isinstance(image, np.ndarray):
-        raise ValueError(f"block_flow: {name} must be a numpy array, got {type(image).__name__}")
+        raise ValueError(  # noqa: TRY004
+            f"block_flow: {name} must be a numpy array, got {type(image).__name__}"
+        )
     if image.dtype != np.float32:
         raise ValueError(f"block_flow: {name} must be float32, got {image.dtype}")
     if image.ndim != 2:
@@ -530,7 +871,9 @@ def _check_field(name: str, field: F32 | None, rows: int, cols: int) -> F32 | No
             f"block_flow: {name} has {field.shape[0]}x{field.shape[1]} blocks, "
             f"the frame has {rows}x{cols}"
         )
-    return np.nan_to_num(field.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    out = _f32(field)
+    finite = np.isfinite(out)
+    return out if finite.all() else _f32(np.where(finite, out, 0.0))
 
 
 def block_flow(
@@ -563,8 +906,8 @@ def block_flow(
     levels = max(1, min(cfg.levels, int(np.log2(min(h, w) / (2 * n))) + 1))
     pyr_cur, pyr_prev = [cur], [prev]
     for _ in range(levels - 1):
-        pyr_cur.append(cv2.pyrDown(pyr_cur[-1]))
-        pyr_prev.append(cv2.pyrDown(pyr_prev[-1]))
+        pyr_cur.append(_f32(cv2.pyrDown(pyr_cur[-1])))
+        pyr_prev.append(_f32(cv2.pyrDown(pyr_prev[-1])))
 
     sub = np.zeros((1, 1, 2), np.float32)
     for level in range(levels - 1, -1, -1):
@@ -577,24 +920,28 @@ def block_flow(
             if f is not None and level in (0, levels - 1)
         ]
         if level == levels - 1:
-            vec, sad, sub = _exhaustive(lv, min(cfg.coarse_radius_px, limit))
+            radius = min(cfg.coarse_radius_px, limit)
+            vec, sad, sub = _exhaustive(lv, radius)
+            # What lies within the exhaustive window has been looked at already.
+            zero = np.zeros_like(vec)
+            alternatives = [_beyond(a, zero, radius, vec) for a in alternatives]
         else:
             vec = _clamp(np.rint(2.0 * _resample_grid(sub, lv.rows, lv.cols)), limit)
+            if level == 0:
+                # Within a pixel of the parent's vector the Lucas-Kanade step looks anyway.
+                alternatives = [_beyond(a, vec, 1, vec) for a in alternatives]
             # Boundaries are found on the coarser levels, where they cost a quarter; the zero
             # vector matters most on the finest level (a target the camera follows).
             alternatives.insert(0, _odd_neighbour(vec) if level > 0 else np.zeros_like(vec))
         alternatives = _distinct(vec, alternatives)
-        sads = lv.sad_fields(alternatives if level == levels - 1 else [vec, *alternatives])
-        if level < levels - 1:
-            sad, sads = sads[0], sads[1:]
-        before = vec.copy()
-        _select(vec, sad, alternatives, sads)
         if level == 0:
-            return _finest(lv, vec, sad, cfg, (h, w), limit)
+            return _finest(lv, vec, alternatives, cfg, shape=(h, w), limit=limit)
         if level == levels - 1:
+            before = vec.copy()
+            _select(vec, sad, alternatives, lv.sad_fields(alternatives, (before, sad.copy())))
             # A candidate that won a block brings no sub-pixel part of its own.
-            sub = np.where((vec != before).any(axis=-1, keepdims=True), vec, sub)
+            sub = np.where(_differs(vec, before)[..., None], vec, sub)
         else:
-            vec, sad, side, settled = _diamond(lv, vec, sad, cfg.refine_radius_px, limit)
+            vec, sad, side, settled = _diamond(lv, vec, cfg.refine_radius_px, limit, alternatives)
             sub = _subpixel_from_diamond(vec, sad, side, settled, "parabola")
     raise AssertionError("unreachable: the loop returns on the finest level")

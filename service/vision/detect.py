@@ -27,6 +27,21 @@ from service.vision.egomotion import predict
 
 F32 = NDArray[np.float32]
 _MIN_COVERAGE = 0.9  # of a block's source pixels inside the previous frame, by the ego-motion
+_MIN_CHANGE = 0.05  # grey levels: a floor under the typical change (a noiseless render)
+_OWN_CHANGE = 2.0  # times the change bar: the block's own content, not its background's edge
+_RING = 2  # blocks: the ring of neighbours that says what the local background leaves behind
+_RING_DR, _RING_DC = (
+    np.array(d)
+    for d in zip(
+        *[
+            (dr, dc)
+            for dr in range(-_RING, _RING + 1)
+            for dc in range(-_RING, _RING + 1)
+            if max(abs(dr), abs(dc)) == _RING
+        ],
+        strict=True,
+    )
+)
 _CENTRE_FLOOR = 0.5  # of the threshold: blocks below it do not pull an object's centre
 
 
@@ -46,6 +61,35 @@ class Residual:
     u: F32
     v: F32
     speed: F32
+
+
+@dataclass(frozen=True, slots=True)
+class Change:
+    """The motion-compensated frame difference per block (grey levels): its mean, and its peak
+    (the largest mean over the block's quarter-blocks: a small object fills more of one)."""
+
+    mean: F32
+    peak: F32
+
+
+def change_per_block(image: F32, grid: tuple[int, int], block_px: int) -> Change:
+    """Block mean and quarter-block peak of a compensated-difference image on the flow's grid
+    of ``block_px`` blocks (in the image's pixels; edge blocks padded by replication)."""
+    rows, cols = grid
+    n = block_px + block_px % 2  # whole quarter-blocks
+    h, w = image.shape
+    if rows * n != h or cols * n != w:
+        image = np.asarray(
+            cv2.copyMakeBorder(
+                image, 0, max(rows * n - h, 0), 0, max(cols * n - w, 0), cv2.BORDER_REPLICATE
+            )[: rows * n, : cols * n],
+            np.float32,
+        )
+    q = np.asarray(
+        cv2.resize(image, (2 * cols, 2 * rows), interpolation=cv2.INTER_AREA), np.float32
+    )
+    a, b, c, d = q[0::2, 0::2], q[0::2, 1::2], q[1::2, 0::2], q[1::2, 1::2]
+    return Change(0.25 * (a + b + c + d), np.maximum(np.maximum(a, b), np.maximum(c, d)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,6 +125,42 @@ def _in_view(flow: FlowField, res: Residual, gx: F32, gy: F32) -> NDArray[np.boo
     return np.asarray(covered >= _MIN_COVERAGE)
 
 
+def _change_ratio(peak: F32, where: NDArray[np.bool_]) -> F32:
+    """At the blocks ``where``, the change peak over what a background block there shows: the
+    median over the ring of blocks two away (the local texture: a corrugated wall leaves more
+    behind than sky), but never less than the frame's median (noise). Zero elsewhere."""
+    rows, cols = peak.shape
+    r, c = np.nonzero(where)
+    pad = cv2.copyMakeBorder(peak, _RING, _RING, _RING, _RING, cv2.BORDER_REFLECT)
+    ring = pad[r[:, None] + _RING + _RING_DR[None, :], c[:, None] + _RING + _RING_DC[None, :]]
+    floor = max(float(np.median(peak)), _MIN_CHANGE)
+    out = np.zeros((rows, cols), np.float32)
+    out[r, c] = peak[r, c] / np.maximum(np.median(ring, axis=1), floor)
+    return out
+
+
+def _aperture_speed(res: Residual, tensor: F32, floor: float) -> F32:
+    """Residual speed with the component along the block's weak texture direction scaled by
+    sqrt(lambda_min / lambda_max) of its structure tensor (but not below sqrt(floor)): a
+    Mahalanobis distance in units of the across-edge uncertainty. Isotropic texture keeps the
+    plain speed."""
+    sxx, sxy, syy = tensor[..., 0], tensor[..., 1], tensor[..., 2]
+    half_tr = 0.5 * (sxx + syy)
+    disc = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
+    lam_max = half_tr + disc
+    lam_min = np.maximum(half_tr - disc, 0.0)
+    # Eigenvector of lam_max (the strong, across-edge direction); any unit vector if isotropic.
+    ex, ey = sxy, lam_max - sxx
+    norm = np.hypot(ex, ey)
+    flat = norm < 1e-9
+    ex = np.where(flat, 1.0, ex / np.where(flat, 1.0, norm))
+    ey = np.where(flat, 0.0, ey / np.where(flat, 1.0, norm))
+    across = res.u * ex + res.v * ey
+    along = res.v * ex - res.u * ey
+    ratio = np.maximum(lam_min / np.maximum(lam_max, 1e-9), floor)
+    return np.asarray(np.sqrt(across * across + ratio * along * along), np.float32)
+
+
 def _focus_mask(focus: Sequence[Focus], gx: F32, gy: F32) -> NDArray[np.bool_]:
     mask = np.zeros(gx.shape, bool)
     for f in focus:
@@ -108,35 +188,57 @@ def detect(
     state: DetectorState,
     *,
     focus: Sequence[Focus] = (),
+    change: Change | None = None,
+    tensor: F32 | None = None,
 ) -> tuple[tuple[Detection, ...], float, DetectorState, Residual]:
     """Objects in one frame, the threshold used (px/frame) and the updated statistics.
 
     ``ego.matrix`` is used whether or not ``ego.valid``: the caller decides what motion to
-    assume when the fit fails (the last valid one, or none).
+    assume when the fit fails (the last valid one, or none). ``change`` (per block, grey
+    levels) is the motion-compensated frame difference: where given, a block must also have
+    changed by ``change_ratio`` times the frame's typical change, or the ego-motion explains
+    it and its flow was a mismatch. ``tensor`` (per block: mean gx*gx, gx*gy, gy*gy) gives
+    each block's uncertainty: along an edge the flow is not determined (the aperture problem),
+    so only the residual across it counts in full.
     """
     res = residual_flow(flow, ego)
     gx, gy = np.meshgrid(flow.centers_x_px, flow.centers_y_px)
     weight = flow.weight
-    tested = res.speed * np.clip(weight / cfg.full_weight, 0.0, 1.0)
     trusted = (weight >= cfg.min_weight) & _in_view(flow, res, gx, gy)
     near = _focus_mask(focus, gx, gy) if focus else np.zeros(weight.shape, bool)
+    scale = np.clip(weight / cfg.full_weight, 0.0, 1.0)
+    plain = res.speed * scale
+    tested = plain if tensor is None else _aperture_speed(res, tensor, cfg.aperture_floor) * scale
     state = _update_stats(tested[trusted & ~near], cfg, state)
     mu, sigma = (state.mu, state.sigma) if state.frames else (cfg.prior_mu, cfg.prior_sigma)
     threshold = max(abs(mu) + cfg.k_sigma * sigma, cfg.min_speed_px_per_frame)
     local = np.full(weight.shape, threshold, np.float32)
     # The outermost blocks match worst (content entering, the prefilter's and the pyramid's
     # replicated borders): they must clear a higher bar.
-    local[[0, -1], :] *= cfg.border_ratio
-    local[:, [0, -1]] *= cfg.border_ratio
+    ring = min(cfg.border_blocks, (min(local.shape) - 1) // 2)
+    if ring > 0:
+        inner = np.zeros(local.shape, bool)
+        inner[ring:-ring, ring:-ring] = True
+        local[~inner] *= cfg.border_ratio
     local = np.where(near, cfg.track_ratio * local, local)
     significant = trusted & (tested > local)
+    if change is not None:
+        # The peak, over what the blocks around show: a block whose content the ego-motion
+        # already explains has not changed more than the local noise and texture make it.
+        candidates = trusted & (plain > local)
+        ratio = _change_ratio(change.peak, candidates)
+        bar = np.where(near, cfg.track_ratio * cfg.change_ratio, cfg.change_ratio)
+        # A block that changed a lot holds something of its own (a small object over an
+        # edge of the background): its structure tensor is the background's, not the object's.
+        significant = (significant | (candidates & (ratio > _OWN_CHANGE * bar))) & (ratio > bar)
     n_sig = int(significant.sum())
     if n_sig == 0:
         return (), threshold, state, res
     if n_sig > cfg.max_area_fraction * significant.size:
         # Most of the frame "moves": the ego-motion fit failed, not a swarm of birds.
         return (), threshold, state, res
-    return _objects(flow, res, significant, tested / local, gx, gy), threshold, state, res
+    excess = np.maximum(tested, np.where(significant & ~(tested > local), plain, 0.0)) / local
+    return _objects(flow, res, significant, excess, gx=gx, gy=gy), threshold, state, res
 
 
 def _objects(
@@ -144,6 +246,7 @@ def _objects(
     res: Residual,
     significant: NDArray[np.bool_],
     excess: F32,
+    *,
     gx: F32,
     gy: F32,
 ) -> tuple[Detection, ...]:
@@ -170,8 +273,7 @@ def _objects(
     ring = around > 0
     lab2 = around[ring]
     cw, cx_sum, cy_sum = (
-        np.bincount(lab2, weights=q[ring], minlength=count)
-        for q in (soft, soft * gx, soft * gy)
+        np.bincount(lab2, weights=q[ring], minlength=count) for q in (soft, soft * gx, soft * gy)
     )
     h, w = flow.frame_shape
     b = flow.block_px

@@ -15,6 +15,7 @@ fit says so (``valid`` False) instead of inventing motion.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -27,19 +28,23 @@ F64 = NDArray[np.float64]
 IDENTITY = np.eye(3)
 _MIN_BLOCKS = 8  # agreeing blocks below which no model is determined with any margin
 _MAX_FIT_BLOCKS = 400  # a regular subsample keeps the spatial spread; 8 parameters need no more
+_MAX_SCORE_BLOCKS = 128  # the hypotheses are scored on a coarser subsample
 _HYPOTHESES = 24  # three-block affine samples tried
 _SEED = 20240611  # fixed: the fit is a pure function of its input
 # Spread (std of the agreeing blocks' positions along their narrower principal axis, in units
 # of half the frame diagonal) below which a model's extra parameters are not determined.
-_SPREAD_HOMOGRAPHY = 0.18
+_SPREAD_HOMOGRAPHY = 0.1
 _SPREAD_AFFINE = 0.08
 _SPREAD_SIMILARITY = 0.02
+_GROUP_GAP = 2  # blocks: agreeing blocks this close belong to one spatial group
+_GROUP_FRACTION = 0.3  # of the agreeing blocks: a group this small may be an object
 
 
 def no_motion(model: str = "none") -> EgoMotion:
     """Identity, not valid: what the perceiver reports when it has no flow to fit."""
-    return EgoMotion(model=model, matrix=IDENTITY.copy(), valid=False, support=0.0,
-                     rms_residual_px=0.0)
+    return EgoMotion(
+        model=model, matrix=IDENTITY.copy(), valid=False, support=0.0, rms_residual_px=0.0
+    )
 
 
 def predict(matrix: F64, xs: NDArray[np.floating], ys: NDArray[np.floating]) -> tuple[F64, F64]:
@@ -96,12 +101,6 @@ def _solve(a: F64, b: F64, w: F64, model: str) -> F64 | None:
     return _to_matrix(params, model)
 
 
-def _apply(h: F64, nx: F64, ny: F64) -> tuple[F64, F64]:
-    den = h[2, 0] * nx + h[2, 1] * ny + h[2, 2]
-    den = np.where(np.abs(den) > 1e-9, den, 1e-9)
-    return (h[0, 0] * nx + h[0, 1] * ny + h[0, 2]) / den, (h[1, 0] * nx + h[1, 1] * ny + h[1, 2]) / den
-
-
 def _hypotheses(nx: F64, ny: F64, npx: F64, npy: F64, prior: F64 | None) -> F64:
     """(k, 3, 3) candidate models: the prior, the median translation, three-block affines."""
     out = [IDENTITY.copy()]
@@ -142,11 +141,78 @@ def _spread(nx: F64, ny: F64, w: F64) -> float:
         return 0.0
     mx, my = float(w @ nx) / total, float(w @ ny) / total
     dx, dy = nx - mx, ny - my
-    cxx, cyy, cxy = float(w @ (dx * dx)) / total, float(w @ (dy * dy)) / total, float(
-        w @ (dx * dy)) / total
+    cxx, cyy, cxy = (
+        float(w @ (dx * dx)) / total,
+        float(w @ (dy * dy)) / total,
+        float(w @ (dx * dy)) / total,
+    )
     half_tr = 0.5 * (cxx + cyy)
     disc = np.sqrt(max(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0.0))
     return float(np.sqrt(max(half_tr - disc, 0.0)))
+
+
+class _Fit:
+    """IRLS of the richest model the agreeing blocks determine (normalised coordinates)."""
+
+    def __init__(
+        self,
+        nx: F64,
+        ny: F64,
+        npx: F64,
+        npy: F64,
+        w0: F64,
+        *,
+        cfg: EgoMotionConfig,
+        norm_px: float,
+    ) -> None:
+        self.nx, self.ny, self.npx, self.npy, self.w0 = nx, ny, npx, npy, w0
+        self.cfg = cfg
+        self.huber = cfg.huber_px / norm_px
+        self.cut = 2.0 * cfg.inlier_px / norm_px
+
+    def refine(self, start: F64, inlier: NDArray[np.bool_]) -> tuple[F64, F64, str]:
+        """(matrix, residual of every block, model) from ``start`` fitted to ``inlier``."""
+        nx, ny, npx, npy = self.nx, self.ny, self.npx, self.npy
+        n_in = int(inlier.sum())
+        model = _model_for(_spread(nx[inlier], ny[inlier], np.ones(n_in)), n_in, self.cfg.model)
+        a, b = _design(nx, ny, npx, npy, model)
+        w = self.w0 * inlier
+        h_norm = start
+        resid = _residuals(h_norm[None], nx, ny, npx, npy)[0]
+        for _ in range(self.cfg.iterations):
+            solved = _solve(a, b, w, model)
+            if solved is None:
+                break
+            h_norm = solved
+            resid = _residuals(h_norm[None], nx, ny, npx, npy)[0]
+            # Huber inside the cut-off (full weight, then falling as 1/r), nothing beyond it:
+            # an object or a mismatch loses all pull on the fit.
+            w = self.w0 * np.where(resid <= self.huber, 1.0, self.huber / np.maximum(resid, 1e-12))
+            w *= resid <= self.cut
+        return h_norm, resid, model
+
+
+def _small_groups(
+    r: NDArray[np.intp], c: NDArray[np.intp], inlier: NDArray[np.bool_], grid: tuple[int, int]
+) -> NDArray[np.intp] | None:
+    """Per block, the number (1, 2, ...) of the small spatial group of agreeing blocks it
+    belongs to, 0 for the main group and the rest; None when the agreeing blocks form one."""
+    mask = np.zeros(grid, np.uint8)
+    mask[r[inlier], c[inlier]] = 1
+    joined = cv2.dilate(mask, np.ones((2 * _GROUP_GAP + 1, 2 * _GROUP_GAP + 1), np.uint8))
+    count, labels = cv2.connectedComponents(joined, connectivity=8)
+    if count <= 2:
+        return None
+    lab = np.where(inlier, labels[r, c], 0)
+    sizes = np.bincount(lab[inlier], minlength=count)
+    small = (sizes > 0) & (sizes <= _GROUP_FRACTION * int(inlier.sum()))
+    small[np.argmax(sizes)] = False
+    small[0] = False
+    if not small.any():
+        return None
+    renumber = np.zeros(count, np.intp)
+    renumber[small] = np.arange(1, int(small.sum()) + 1)
+    return np.asarray(renumber[lab], np.intp)
 
 
 def _model_for(spread: float, n: int, wanted: str) -> str:
@@ -160,7 +226,7 @@ def _model_for(spread: float, n: int, wanted: str) -> str:
     return "translation"
 
 
-def fit_egomotion(
+def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowField's order
     u: F32,
     v: F32,
     weight: F32,
@@ -179,8 +245,8 @@ def fit_egomotion(
     result's matrix is in input-frame pixels; ``valid`` is False (and the matrix the identity)
     when too few blocks agree on one motion or they cover too small a part of the frame.
     """
-    gx, gy = np.meshgrid(xs.astype(np.float64), ys.astype(np.float64))
-    gx, gy = gx.ravel(), gy.ravel()
+    grid_x, grid_y = np.meshgrid(xs.astype(np.float64), ys.astype(np.float64))
+    gx, gy = grid_x.ravel(), grid_y.ravel()
     fu, fv = u.ravel().astype(np.float64), v.ravel().astype(np.float64)
     fw = weight.ravel().astype(np.float64)
     good = (fw >= cfg.min_weight) & np.isfinite(fu) & np.isfinite(fv)
@@ -201,30 +267,37 @@ def fit_egomotion(
     prior_n = t @ prior @ t_inv if prior is not None else None
 
     # Start: the hypothesis most blocks agree with (count, not weight; see the docstring).
-    hyps = _hypotheses(nx, ny, npx, npy, prior_n)
-    agree = _residuals(hyps, nx, ny, npx, npy) <= inlier_n
+    sub = slice(None, None, -(-len(nx) // _MAX_SCORE_BLOCKS))
+    hyps = _hypotheses(nx[sub], ny[sub], npx[sub], npy[sub], prior_n)
+    agree = _residuals(hyps, nx[sub], ny[sub], npx[sub], npy[sub]) <= inlier_n
     best = int(np.argmax(agree.sum(axis=1)))
-    inlier = agree[best]
+    inlier = _residuals(hyps[best][None], nx, ny, npx, npy)[0] <= inlier_n
     if inlier.sum() < _MIN_BLOCKS:
         return EgoMotion(cfg.model, IDENTITY.copy(), False, 0.0, 0.0)
 
-    model = _model_for(_spread(nx[inlier], ny[inlier], np.ones(int(inlier.sum()))),
-                       int(inlier.sum()), cfg.model)
-    a, b = _design(nx, ny, npx, npy, model)
-    huber = cfg.huber_px / norm_px
-    w = w0 * inlier
-    h_norm = hyps[best]
-    resid = _residuals(h_norm[None], nx, ny, npx, npy)[0]
-    for _ in range(cfg.iterations):
-        solved = _solve(a, b, w, model)
-        if solved is None:
-            break
-        h_norm = solved
-        resid = _residuals(h_norm[None], nx, ny, npx, npy)[0]
-        # Huber inside the cut-off (full weight, then falling as 1/r), nothing beyond it: an
-        # object or a mismatch loses all pull on the fit.
-        w = w0 * np.where(resid <= huber, 1.0, huber / np.maximum(resid, 1e-12))
-        w *= resid <= 2.0 * inlier_n
+    fit = _Fit(nx, ny, npx, npy, w0, cfg=cfg, norm_px=norm_px)
+    h_norm, resid, model = fit.refine(hyps[best], inlier)
+    # A richer model may now be determined (the start was an affine through three blocks).
+    if (resid <= inlier_n).sum() > 1.1 * inlier.sum():
+        h_norm, resid, model = fit.refine(h_norm, resid <= inlier_n)
+    inlier = resid <= inlier_n
+    # A compact group of agreeing blocks far from the rest may agree only because a flexible
+    # model bends to it (a target the camera follows, over a strip of ground): if the motion
+    # of the rest does not predict it, it is an object, not background.
+    rows, cols = u.shape
+    groups = _small_groups(idx // cols, idx % cols, inlier, (rows, cols))
+    if groups is not None:
+        rest = inlier & (groups == 0)
+        if rest.sum() >= _MIN_BLOCKS:
+            h_rest, resid_rest, _ = fit.refine(h_norm, rest)
+            out = np.zeros_like(inlier)
+            for k in range(1, int(groups.max()) + 1):
+                member = groups == k
+                if member.any() and float(np.median(resid_rest[member])) > 0.5 * inlier_n:
+                    out |= member
+            if out.any():
+                h_norm, resid, model = fit.refine(h_rest, inlier & ~out)
+                resid = np.where(out, np.maximum(resid, 2.0 * inlier_n), resid)
     inlier = resid <= inlier_n
     n_in = int(inlier.sum())
     matrix = t_inv @ h_norm @ t

@@ -1,14 +1,23 @@
 """The vision core end to end: frame -> flow field -> ego-motion -> detections -> tracks.
 
 Two small stateful steps, one per pipeline stage (flow, perceive), each holding only what the
-next frame needs (the previous working image and flow; the moving averages and tracks). Both
-are synchronous and do no I/O; ``Pipeline`` chains them for offline use (detect, evaluate).
+next frame needs (the previous working image, flow and ego-motion; the moving averages and
+tracks). Both are synchronous and do no I/O; ``Pipeline`` chains them for offline use (detect,
+evaluate).
+
+The flow step also fits the ego-motion and measures the motion-compensated frame difference
+(the previous working image warped by the ego-motion against the current one): the block flow
+alone cannot tell a block that moves from a block whose match is ambiguous (repetitive
+texture, an edge, low contrast), but a block the ego-motion already explains does not change.
+Both travel with the flow field as a ``CompensatedFlow``; a plain ``FlowField`` still works
+(the perceive step fits the ego-motion itself and detects on the flow alone).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -16,24 +25,82 @@ from service.config import EgoMotionConfig, VisionConfig
 from service.errors import FrameError
 from service.messages import Detections, EgoMotion, FlowField, Tracks
 from service.vision.blockflow import BlockFlow, block_centers, block_flow
-from service.vision.detect import DetectorState, Focus, Residual, detect
+from service.vision.detect import DetectorState, Focus, Residual, change_per_block, detect
 from service.vision.egomotion import fit_egomotion, no_motion, predict
 from service.vision.frames import to_gray
 from service.vision.prefilter import prefilter
 from service.vision.track import TrackerState, predicted_centers, update
 
 F32 = NDArray[np.float32]
-_PREDICTION_FIT = EgoMotionConfig(model="affine", iterations=2)
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class CompensatedFlow(FlowField):
+    """A flow field with the ego-motion fitted to it and the motion-compensated difference.
+
+    ``change`` is |current - previous warped by ``ego.matrix``| on the working image (grey
+    levels, ``change_scale`` input pixels per pixel); None on the first frame. ``tensor`` is
+    each block's structure tensor (the directions its texture fixes the flow in: an edge only
+    across itself).
+    """
+
+    ego: EgoMotion | None = None
+    change: F32 | None = None
+    change_scale: float = 1.0
+    tensor: F32 | None = None  # (rows, cols, 3): per block mean of gx*gx, gx*gy, gy*gy
+
+
+class _EgoFilter:
+    """Fits the ego-motion frame by frame and decides what motion detection assumes.
+
+    A failed fit (open sky, a blurred frame) is reported as such (``valid`` False) but carries
+    the last valid motion for ``hold_frames`` frames (the camera's motion is smooth), then the
+    identity: a camera on blank sky sees nothing it could compensate.
+    """
+
+    def __init__(self, cfg: EgoMotionConfig) -> None:
+        self._cfg = cfg
+        self._held: F64 | None = None
+        self._since_valid = 0
+
+    def reset(self) -> None:
+        self._held = None
+        self._since_valid = 0
+
+    def fit(self, flow: FlowField) -> EgoMotion:
+        h, w = flow.frame_shape
+        hold = self._cfg.hold_frames
+        prior = self._held if self._since_valid <= hold else None
+        ego = fit_egomotion(
+            flow.u_px,
+            flow.v_px,
+            flow.weight,
+            flow.centers_x_px,
+            flow.centers_y_px,
+            self._cfg,
+            norm_px=0.5 * float(np.hypot(h, w)),
+            prior=prior,
+        )
+        if ego.valid:
+            self._held, self._since_valid = ego.matrix, 0
+            return ego
+        self._since_valid += 1
+        if self._held is not None and self._since_valid <= hold:
+            return EgoMotion(ego.model, self._held, False, ego.support, ego.rms_residual_px)
+        return ego
 
 
 class FlowEstimator:
-    """Prefilter and block flow of each frame against the previous one."""
+    """Prefilter, block flow, ego-motion and compensated difference of each frame."""
 
     def __init__(self, cfg: VisionConfig) -> None:
         self._cfg = cfg
         self._prev: F32 | None = None
         self._shape: tuple[int, ...] | None = None
         self._last: BlockFlow | None = None
+        self._predicted: F32 | None = None
+        self._ego = _EgoFilter(cfg.egomotion)
         self._scale = 1.0
 
     def reset(self) -> None:
@@ -41,6 +108,8 @@ class FlowEstimator:
         self._prev = None
         self._shape = None
         self._last = None
+        self._predicted = None
+        self._ego.reset()
 
     def step(self, image: NDArray[np.generic], frame_id: int, t_capture: float) -> FlowField:
         """Flow of this frame; the first frame (or the first after reset) gives ``valid`` False."""
@@ -57,27 +126,71 @@ class FlowEstimator:
         h, w = gray.shape
         if self._prev is None:
             self._prev = pre.image
-            return _empty_flow(frame_id, t_capture, (h, w), pre.image.shape, fc.block_px, pre.scale)
-        prior = predicted = None
-        if self._last is not None:
-            prior = self._last.vectors
-            predicted = _global_prediction(self._last)
-        bf = block_flow(self._prev, pre.image, fc, prior=prior, predicted=predicted)
+            return _empty_flow(
+                frame_id, t_capture, (h, w), pre.image.shape, block_px=fc.block_px, scale=pre.scale
+            )
+        prior = self._last.vectors if self._last is not None else None
+        bf = block_flow(self._prev, pre.image, fc, prior=prior, predicted=self._predicted)
+        field = _to_field(bf, frame_id, t_capture, (h, w), pre.scale)
+        ego = self._ego.fit(field)
+        change = _compensated_difference(self._prev, pre.image, ego.matrix, pre.scale)
+        self._predicted = _working_prediction(bf, ego, pre.scale)
         self._prev = pre.image
         self._last = bf
-        return _to_field(bf, frame_id, t_capture, (h, w), pre.scale)
+        return CompensatedFlow(
+            **{f.name: getattr(field, f.name) for f in fields(field)},
+            ego=ego,
+            change=change,
+            change_scale=pre.scale,
+            tensor=_structure_tensor(pre.image, bf.u.shape, bf.block_px),
+        )
 
 
-def _global_prediction(last: BlockFlow) -> F32 | None:
-    """Last frame's flow smoothed into one affine motion: the prediction for this frame."""
-    hs, ws = last.shape
-    xs, ys = block_centers(hs, ws, last.block_px)
-    ego = fit_egomotion(last.u, last.v, last.weight, xs, ys, _PREDICTION_FIT,
-                        norm_px=0.5 * float(np.hypot(hs, ws)))
+def _working_matrix(matrix: F64, scale: float) -> F64:
+    """An input-pixel map as a working-pixel one (pixel centres scale about -0.5)."""
+    s = np.array([[scale, 0.0, 0.5 * scale - 0.5], [0.0, scale, 0.5 * scale - 0.5], [0, 0, 1.0]])
+    return np.asarray(np.linalg.inv(s) @ matrix @ s, np.float64)
+
+
+def _compensated_difference(prev: F32, cur: F32, matrix: F64, scale: float) -> F32:
+    """|cur - prev warped by the ego-motion| (working image, grey levels)."""
+    hw = _working_matrix(matrix, scale)
+    warped = cv2.warpPerspective(
+        prev,
+        hw,
+        (cur.shape[1], cur.shape[0]),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return np.asarray(cv2.absdiff(cur, warped), np.float32)
+
+
+def _structure_tensor(image: F32, grid: tuple[int, int], block_px: int) -> F32:
+    """(rows, cols, 3) per-block mean of gx*gx, gx*gy, gy*gy (Sobel, grey levels per pixel)."""
+    rows, cols = grid
+    h, w = image.shape
+    if rows * block_px != h or cols * block_px != w:
+        image = np.asarray(
+            cv2.copyMakeBorder(
+                image, 0, rows * block_px - h, 0, cols * block_px - w, cv2.BORDER_REPLICATE
+            ),
+            np.float32,
+        )
+    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    products = cv2.merge([gx * gx, gx * gy, gy * gy])
+    return np.asarray(cv2.resize(products, (cols, rows), interpolation=cv2.INTER_AREA), np.float32)
+
+
+def _working_prediction(bf: BlockFlow, ego: EgoMotion, scale: float) -> F32 | None:
+    """This frame's ego-motion as per-block flow on the working grid: the next frame's
+    global-motion candidate (the camera's motion changes little from frame to frame)."""
     if not ego.valid:
         return None
+    hs, ws = bf.shape
+    xs, ys = block_centers(hs, ws, bf.block_px)
     gx, gy = np.meshgrid(xs, ys)
-    pu, pv = predict(ego.matrix, gx, gy)
+    pu, pv = predict(_working_matrix(ego.matrix, scale), gx, gy)
     return np.stack([pu, pv], axis=-1).astype(np.float32)
 
 
@@ -86,8 +199,11 @@ def _to_field(
 ) -> FlowField:
     hs, ws = bf.shape
     xs, ys = block_centers(hs, ws, bf.block_px)
+
     # Working-image coordinates to input-frame pixels: pixel centres scale about -0.5.
-    to_input = lambda c: ((c + 0.5) * scale - 0.5).astype(np.float32)  # noqa: E731
+    def to_input(c: F32) -> F32:
+        return ((c + 0.5) * scale - 0.5).astype(np.float32)
+
     return FlowField(
         frame_id=frame_id,
         t_capture=t,
@@ -108,6 +224,7 @@ def _empty_flow(
     t: float,
     shape: tuple[int, int],
     work_shape: tuple[int, ...],
+    *,
     block_px: int,
     scale: float,
 ) -> FlowField:
@@ -116,7 +233,7 @@ def _empty_flow(
     zeros = np.zeros((rows, cols), np.float32)
     bf = BlockFlow(zeros, zeros, zeros, zeros, block_px, (hs, ws))
     field = _to_field(bf, frame_id, t, shape, scale)
-    return FlowField(**{**{s: getattr(field, s) for s in field.__slots__}, "valid": False})
+    return FlowField(**{**{f.name: getattr(field, f.name) for f in fields(field)}, "valid": False})
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,10 +248,8 @@ class Perception:
 class Perceiver:
     """Ego-motion, detection and tracking over successive flow fields.
 
-    When the ego-motion fit fails (open sky, a blurred frame) detection goes on with the last
-    valid motion for ``egomotion.hold_frames`` frames (the camera's motion is smooth), then
-    with none (a camera on blank sky sees nothing it could compensate); the published
-    ``EgoMotion`` keeps ``valid`` False either way, so the decision stage knows.
+    Takes the ego-motion and the compensated difference from a ``CompensatedFlow``; fits the
+    ego-motion itself from a plain ``FlowField`` (and detects on the flow alone).
     """
 
     def __init__(self, cfg: VisionConfig, fps: float = 30.0) -> None:
@@ -142,8 +257,7 @@ class Perceiver:
         self._fps = fps
         self._det = DetectorState()
         self._trk = TrackerState()
-        self._held: NDArray[np.float64] | None = None  # last valid ego-motion matrix
-        self._since_valid = 0
+        self._ego = _EgoFilter(cfg.egomotion)
 
     def step(self, flow: FlowField) -> Perception:
         h, w = flow.frame_shape
@@ -152,34 +266,33 @@ class Perceiver:
             dets = Detections(flow.frame_id, flow.t_capture, False, (), 0.0, ego, (h, w))
             self._trk, tracks = update(self._trk, (), self._cfg.track, fps=self._fps)
             return Perception(
-                dets, Tracks(flow.frame_id, flow.t_capture, False, tracks, (h, w), False,
-                             self._fps), None
+                dets,
+                Tracks(flow.frame_id, flow.t_capture, False, tracks, (h, w), False, self._fps),
+                None,
             )
-        hold = self._cfg.egomotion.hold_frames
-        prior = self._held if self._since_valid <= hold else None
-        ego = fit_egomotion(
-            flow.u_px, flow.v_px, flow.weight, flow.centers_x_px, flow.centers_y_px,
-            self._cfg.egomotion, norm_px=0.5 * float(np.hypot(h, w)), prior=prior,
-        )
-        if ego.valid:
-            self._held, self._since_valid = ego.matrix, 0
+        change = None
+        if isinstance(flow, CompensatedFlow) and flow.ego is not None:
+            ego = flow.ego
+            if flow.change is not None:
+                block = max(round(flow.block_px / flow.change_scale), 1)
+                change = change_per_block(flow.change, flow.weight.shape, block)
         else:
-            self._since_valid += 1
-            used = self._held if self._held is not None and self._since_valid <= hold else None
-            if used is not None:
-                ego = EgoMotion(ego.model, used, False, ego.support, ego.rms_residual_px)
+            ego = self._ego.fit(flow)
         focus = [
             Focus(x, y, 0.5 * t.size_px + flow.block_px)
-            for t, (x, y) in zip(self._trk.tracks, predicted_centers(self._trk, ego.matrix),
-                                 strict=True)
+            for t, (x, y) in zip(
+                self._trk.tracks, predicted_centers(self._trk, ego.matrix), strict=True
+            )
             if t.confirmed
         ]
+        tensor = flow.tensor if isinstance(flow, CompensatedFlow) else None
         objects, threshold, self._det, residual = detect(
-            flow, ego, self._cfg.detect, self._det, focus=focus
+            flow, ego, self._cfg.detect, self._det, focus=focus, change=change, tensor=tensor
         )
         dets = Detections(flow.frame_id, flow.t_capture, True, objects, threshold, ego, (h, w))
-        self._trk, tracks = update(self._trk, objects, self._cfg.track, fps=self._fps,
-                                   ego=ego.matrix)
+        self._trk, tracks = update(
+            self._trk, objects, self._cfg.track, fps=self._fps, ego=ego.matrix
+        )
         return Perception(
             dets,
             Tracks(flow.frame_id, flow.t_capture, True, tracks, (h, w), ego.valid, self._fps),

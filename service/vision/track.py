@@ -24,6 +24,23 @@ from service.messages import Detection, Track
 
 F64 = NDArray[np.float64]
 _MIN_GROWTH_PER_FRAME = 0.002  # below this, size change is noise: no time to contact
+_MIN_GROWTH_SAMPLES = 8  # hits the growth rate must be fitted over before it gives one
+
+
+Mat = tuple[float, float, float, float, float, float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class _Anchor:
+    """A past position of the track carried along with the background to the current frame,
+    and the residual flow the track has reported since: where the flow says it should be now
+    is ``(x + dx, y + dy)``."""
+
+    x: float
+    y: float
+    dx: float
+    dy: float
+    age: int  # the track's age when the anchor was set
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,6 +57,7 @@ class _TrackState:
     age: int
     hits: int
     misses: int
+    anchors: tuple[_Anchor, ...]  # oldest first, at most two
     sizes: tuple[tuple[int, float], ...]  # (age, log size) of the recent hits
     growth: float
     last: Detection | None
@@ -55,29 +73,32 @@ def _size(det: Detection) -> float:
     return math.sqrt(max(det.bbox_px[2] * det.bbox_px[3], 1))
 
 
-def _apply(h: F64, xy: F64) -> F64:
-    """Points (n, 2) through the homogeneous 3x3 ``h``."""
-    den = h[2, 0] * xy[:, 0] + h[2, 1] * xy[:, 1] + h[2, 2]
-    den = np.where(np.abs(den) > 1e-9, den, 1e-9)
-    x = (h[0, 0] * xy[:, 0] + h[0, 1] * xy[:, 1] + h[0, 2]) / den
-    y = (h[1, 0] * xy[:, 0] + h[1, 1] * xy[:, 1] + h[1, 2]) / den
-    return np.stack([x, y], axis=1)
+def _mat(h: F64) -> Mat:
+    return tuple(float(v) for v in (h / h[2, 2]).ravel())  # type: ignore[return-value]
+
+
+def _map(m: Mat, x: float, y: float) -> tuple[float, float]:
+    """One point through a homogeneous 3x3 (plain floats: a handful of points per track)."""
+    den = m[6] * x + m[7] * y + m[8]
+    den = den if abs(den) > 1e-9 else 1e-9
+    return (m[0] * x + m[1] * y + m[2]) / den, (m[3] * x + m[4] * y + m[5]) / den
 
 
 def _slope(points: tuple[tuple[int, float], ...]) -> float:
     """Least-squares slope of log size over age (1/frame); 0 for fewer than three points."""
-    if len(points) < 3:
+    n = len(points)
+    if n < 3:
         return 0.0
-    t = np.array([p[0] for p in points], np.float64)
-    s = np.array([p[1] for p in points], np.float64)
-    t -= t.mean()
-    den = float(t @ t)
-    return float(t @ (s - s.mean()) / den) if den > 0 else 0.0
+    mt = sum(p[0] for p in points) / n
+    ms = sum(p[1] for p in points) / n
+    den = sum((p[0] - mt) ** 2 for p in points)
+    return sum((p[0] - mt) * (p[1] - ms) for p in points) / den if den > 0 else 0.0
 
 
 def _public(t: _TrackState, fps: float) -> Track:
     ttc = None
-    if t.growth > _MIN_GROWTH_PER_FRAME:
+    # Sizes come in whole blocks: a growth rate fitted over a few of them is noise.
+    if t.growth > _MIN_GROWTH_PER_FRAME and len(t.sizes) >= _MIN_GROWTH_SAMPLES:
         ttc = 1.0 / (t.growth * fps)
     return Track(
         track_id=t.track_id,
@@ -94,14 +115,27 @@ def _public(t: _TrackState, fps: float) -> Track:
     )
 
 
+def _forward(ego: F64 | None) -> Mat:
+    """previous -> current frame points (the inverse of the ego-motion's matrix)."""
+    return _mat(np.asarray(np.linalg.inv(ego), np.float64)) if ego is not None else _mat(np.eye(3))
+
+
 def predicted_centers(state: TrackerState, ego: F64 | None = None) -> list[tuple[float, float]]:
     """Where each track is expected in the next frame, given that frame's ego-motion."""
-    if not state.tracks:
-        return []
-    fwd = np.linalg.inv(ego) if ego is not None else np.eye(3)
-    prev = np.array([t.center for t in state.tracks], np.float64)
-    res = np.array([t.residual for t in state.tracks], np.float64)
-    return [(float(x), float(y)) for x, y in _apply(fwd, prev) + res]
+    fwd = _forward(ego)
+    out = []
+    for t in state.tracks:
+        x, y = _map(fwd, *t.center)
+        out.append((x + t.residual[0], y + t.residual[1]))
+    return out
+
+
+def _carry(anchors: tuple[_Anchor, ...], fwd: Mat, rx: float, ry: float) -> tuple[_Anchor, ...]:
+    out = []
+    for a in anchors:
+        x, y = _map(fwd, a.x, a.y)
+        out.append(_Anchor(x, y, a.dx + rx, a.dy + ry, a.age))
+    return tuple(out)
 
 
 def update(
@@ -118,24 +152,22 @@ def update(
     ego-motion's matrix; None: a still camera).
     """
     h = ego if ego is not None else np.eye(3)
+    back, fwd = _mat(h), _forward(h)
     window_mask = (1 << cfg.confirm_window) - 1
     n_t, n_d = len(state.tracks), len(detections)
+    # The detection's own flow: where its content was in the previous frame, and how it moved.
+    own = []
+    for d in detections:
+        (cx, cy), (rx, ry) = d.center_px, d.velocity_px_per_frame
+        ox, oy = _map(back, cx, cy)
+        own.append((cx - ox + rx, cy - oy + ry))
     matched: dict[int, int] = {}
-    consistent: set[int] = set()
-    if n_d:
-        centers = np.array([d.center_px for d in detections], np.float64)
-        resid = np.array([d.velocity_px_per_frame for d in detections], np.float64)
-        # Where each detection's content was in the previous frame, by its own flow.
-        origin = _apply(h, centers) - resid
-        own_flow = centers - origin
+    pred = predicted_centers(state, h)
     if n_t and n_d:
-        prev = np.array([t.center for t in state.tracks], np.float64)
-        pred = np.array(predicted_centers(state, h), np.float64)
+        centers = np.array([d.center_px for d in detections], np.float64)
+        p = np.array(pred, np.float64)
         gate = cfg.gate_px + 0.5 * np.array([t.size_px for t in state.tracks])
-        dist = np.hypot(*(centers[None, :, :] - pred[:, None, :]).transpose(2, 0, 1))
-        back = np.hypot(*(origin[None, :, :] - prev[:, None, :]).transpose(2, 0, 1))
-        speed = np.hypot(resid[:, 0], resid[:, 1])
-        agrees = back <= cfg.flow_gate_px + cfg.flow_gate_ratio * speed[None, :]
+        dist = np.hypot(centers[None, :, 0] - p[:, None, 0], centers[None, :, 1] - p[:, None, 1])
         # Greedy nearest-first association inside each track's gate.
         ti_s, di_s = np.nonzero(dist <= gate[:, None])
         order = np.argsort(dist[ti_s, di_s], kind="stable")
@@ -146,30 +178,43 @@ def update(
                 continue
             matched[ti] = di
             used_d.add(di)
-            if agrees[ti, di]:
-                consistent.add(ti)
 
     out: list[_TrackState] = []
     a = cfg.velocity_alpha
-    fwd = np.linalg.inv(h)
+    half_window = max(cfg.anchor_frames // 2, 1)
     for ti, t in enumerate(state.tracks):
         if ti in matched:
-            di = matched[ti]
-            d = detections[di]
-            size = _size(d)
+            d = detections[matched[ti]]
+            cx, cy = d.center_px
             rx, ry = d.velocity_px_per_frame
-            fx, fy = (float(v) for v in own_flow[di])
+            anchors = _carry(t.anchors, fwd, rx, ry)
+            # Consistent: the track has moved against the background at least about as far
+            # as its flow says, in that direction. A mismatch (a period of repetitive texture,
+            # an edge) stays with the background while its flow says it moves. (Moving further
+            # is fine: the flow of a small fast object reads low, blended with its background.)
+            old = anchors[0]
+            moved_x, moved_y = cx - old.x, cy - old.y
+            claimed = math.hypot(old.dx, old.dy)
+            along = (moved_x * old.dx + moved_y * old.dy) / claimed if claimed > 0 else 0.0
+            agrees = along >= (1.0 - cfg.flow_gate_ratio) * claimed - cfg.flow_gate_px
+            if t.age - anchors[-1].age >= half_window:
+                anchors = (*anchors, _Anchor(cx, cy, 0.0, 0.0, t.age))[-2:]
+            # Relative velocity for the prediction, from the positions (against the background):
+            # the flow of a small fast object reads low.
+            bx, by = _map(fwd, *t.center)
+            vx, vy = cx - bx, cy - by
+            fx, fy = own[matched[ti]]
             history = ((t.history << 1) | 1) & window_mask
-            good = ((t.consistent << 1) | (ti in consistent)) & window_mask
-            sizes = (*t.sizes, (t.age, math.log(size)))[-cfg.growth_frames :]
+            good = ((t.consistent << 1) | agrees) & window_mask
+            sizes = (*t.sizes, (t.age, math.log(_size(d))))[-cfg.growth_frames :]
             g = cfg.growth_alpha
             out.append(
                 replace(
                     t,
                     center=d.center_px,
                     velocity=((1 - a) * t.velocity[0] + a * fx, (1 - a) * t.velocity[1] + a * fy),
-                    residual=((1 - a) * t.residual[0] + a * rx, (1 - a) * t.residual[1] + a * ry),
-                    size_px=size,
+                    residual=((1 - a) * t.residual[0] + a * vx, (1 - a) * t.residual[1] + a * vy),
+                    size_px=_size(d),
                     bbox=d.bbox_px,
                     history=history,
                     consistent=good,
@@ -177,6 +222,7 @@ def update(
                     age=t.age + 1,
                     hits=t.hits + 1,
                     misses=0,
+                    anchors=anchors,
                     sizes=sizes,
                     growth=(1 - g) * t.growth + g * _slope(sizes),
                     last=d,
@@ -186,15 +232,15 @@ def update(
             history = (t.history << 1) & window_mask
             if t.misses + 1 > cfg.max_misses or not (t.confirmed or history):
                 continue  # ended: too many misses, or a tentative track that never repeated
-            (cx, cy), = _apply(fwd, np.array([t.center])) + np.array([t.residual])
             out.append(
                 replace(
                     t,
-                    center=(float(cx), float(cy)),
+                    center=pred[ti],
                     history=history,
                     consistent=(t.consistent << 1) & window_mask,
                     age=t.age + 1,
                     misses=t.misses + 1,
+                    anchors=_carry(t.anchors, fwd, *t.residual),
                     last=None,
                 )
             )
@@ -203,21 +249,21 @@ def update(
     for di, d in enumerate(detections):
         if di in taken:
             continue
-        fx, fy = (float(v) for v in own_flow[di])
         out.append(
             _TrackState(
                 track_id=next_id,
                 center=d.center_px,
-                velocity=(fx, fy),
+                velocity=own[di],
                 residual=d.velocity_px_per_frame,
                 size_px=_size(d),
                 bbox=d.bbox_px,
                 history=1,
                 consistent=1,  # the first hit: nothing to be inconsistent with yet
-                confirmed=cfg.confirm_hits <= 0,
+                confirmed=cfg.confirm_hits <= 1,
                 age=1,
                 hits=1,
                 misses=0,
+                anchors=(_Anchor(*d.center_px, 0.0, 0.0, 0),),
                 sizes=((0, math.log(_size(d))),),
                 growth=0.0,
                 last=d,

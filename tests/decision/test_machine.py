@@ -860,3 +860,16 @@ def test_statustext_fits_and_commands_are_stamped(
             assert c.reason
             if c.kind is CommandKind.STATUSTEXT:
                 assert len(c.args["text"]) <= STATUSTEXT_MAX_CHARS
+
+
+def test_min_avoid_keeps_the_sidestep_going_through_an_early_clear() -> None:
+    """With min_avoid_s set, a clear path right after the sidestep starts does not end it."""
+    sim = reach(State.AVOID, DecisionConfig(min_avoid_s=1.0))
+    started = sim.state.since_s
+    assert started is not None
+    while sim.now - started < 0.9:
+        commands = sim.tick(ThreatLevel.NONE)
+        assert sim.state.state is State.AVOID
+        assert CommandKind.VELOCITY_BODY in _kinds(commands)
+    sim.until(State.HOLD, limit=40)
+    assert sim.now - started >= 1.0

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, MutableMapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -32,7 +33,8 @@ class Deps:
 @pytest.fixture
 def deps() -> Iterator[Deps]:
     recorder = FlightRecorder(RecorderConfig(enabled=False))
-    yield Deps(Heartbeat(), ServiceStatus(vehicle_required=False), Metrics(), recorder)
+    heartbeat = Heartbeat(("capture", "flow", "perceive", "decide"))
+    yield Deps(heartbeat, ServiceStatus(vehicle_required=False), Metrics(), recorder)
     recorder.close()
 
 
@@ -44,7 +46,7 @@ def recording(tmp_path: Path) -> Iterator[FlightRecorder]:
 
 
 @pytest.fixture
-def logs() -> Iterator[list[dict[str, object]]]:
+def logs() -> Iterator[list[MutableMapping[str, Any]]]:
     """Captured log events with the contextvars merged in (capture_logs alone drops them)."""
     capture = LogCapture()
     old = structlog.get_config()

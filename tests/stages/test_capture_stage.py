@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import asyncio
 
+from stagekit import TIMEOUT_S, Deps, EndlessSource, ListSource, frame
+
 from service.channels import ChannelClosed, LatestChannel
 from service.messages import Frame
 from service.stages import capture
-
-from stagekit import TIMEOUT_S, Deps, EndlessSource, ListSource, frame
 
 
 async def test_a_finite_source_is_published_then_the_channel_closes(deps: Deps) -> None:
@@ -19,19 +19,25 @@ async def test_a_finite_source_is_published_then_the_channel_closes(deps: Deps) 
     got: list[Frame] = []
 
     async def consume() -> None:
-        async for f in out:
-            got.append(f)
+        got.extend([f async for f in out])
 
     async with asyncio.timeout(TIMEOUT_S), asyncio.TaskGroup() as tg:
         tg.create_task(consume())
         await capture.run(
-            source, out, stop=asyncio.Event(), heartbeat=deps.heartbeat, status=deps.status,
-            metrics=deps.metrics, recorder=deps.recorder,
+            source,
+            out,
+            stop=asyncio.Event(),
+            heartbeat=deps.heartbeat,
+            status=deps.status,
+            metrics=deps.metrics,
+            recorder=deps.recorder,
         )
     stats = out.statistics()
-    assert stats.closed and stats.put == 3
+    assert stats.closed
+    assert stats.put == 3
     ids = [f.frame_id for f in got]
-    assert ids == sorted(ids) and ids[-1] == 2  # in order; the newest is never lost
+    assert ids == sorted(ids)
+    assert ids[-1] == 2
     assert len(ids) + stats.dropped == 3
     assert deps.heartbeat.snapshot()["capture"].frames == 3
     assert deps.status.last_frame_s == frames[-1].t_capture
@@ -47,8 +53,13 @@ async def test_stop_ends_intake_and_closes_the_channel(deps: Deps) -> None:
     async with asyncio.timeout(TIMEOUT_S), asyncio.TaskGroup() as tg:
         tg.create_task(
             capture.run(
-                source, out, stop=stop, heartbeat=deps.heartbeat, status=deps.status,
-                metrics=deps.metrics, recorder=deps.recorder,
+                source,
+                out,
+                stop=stop,
+                heartbeat=deps.heartbeat,
+                status=deps.status,
+                metrics=deps.metrics,
+                recorder=deps.recorder,
             )
         )
         first = await out.get()

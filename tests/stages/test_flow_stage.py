@@ -45,12 +45,23 @@ async def test_a_slow_stage_drops_frames_and_counts_them(deps: Deps) -> None:
     async with asyncio.timeout(TIMEOUT_S):
         async with asyncio.TaskGroup() as tg:
             tg.create_task(
-                flow.run(frames, flows, estimator, gap_s=1.0, heartbeat=deps.heartbeat,
-                         metrics=deps.metrics)
+                flow.run(
+                    frames,
+                    flows,
+                    estimator,
+                    gap_s=1.0,
+                    heartbeat=deps.heartbeat,
+                    metrics=deps.metrics,
+                )
             )
             await capture.run(
-                source, frames, stop=asyncio.Event(), heartbeat=deps.heartbeat,
-                status=deps.status, metrics=deps.metrics, recorder=deps.recorder,
+                source,
+                frames,
+                stop=asyncio.Event(),
+                heartbeat=deps.heartbeat,
+                status=deps.status,
+                metrics=deps.metrics,
+                recorder=deps.recorder,
             )
             # Every frame has been captured while flow was stuck on its first one.
             assert len(frames) <= 1
@@ -75,8 +86,9 @@ async def test_a_gap_or_a_size_change_resets_the_estimator(deps: Deps) -> None:
     sequence = [frame(0, 0.0), frame(1, 0.5), frame(2, 2.0), frame(3, 2.03, shape=(24, 32))]
     async with asyncio.timeout(TIMEOUT_S), asyncio.TaskGroup() as tg:
         tg.create_task(
-            flow.run(frames, flows, estimator, gap_s=1.0, heartbeat=deps.heartbeat,
-                     metrics=deps.metrics)
+            flow.run(
+                frames, flows, estimator, gap_s=1.0, heartbeat=deps.heartbeat, metrics=deps.metrics
+            )
         )
         for f in sequence:
             frames.put(f)

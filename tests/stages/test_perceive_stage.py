@@ -21,8 +21,14 @@ async def test_tracks_are_published_and_recorded(deps: Deps, recording: FlightRe
     tracks: LatestChannel[Tracks] = LatestChannel("tracks")
     async with asyncio.timeout(TIMEOUT_S), asyncio.TaskGroup() as tg:
         tg.create_task(
-            perceive.run(flows, tracks, Perceiver(VisionConfig()), heartbeat=deps.heartbeat,
-                         metrics=deps.metrics, recorder=recording)
+            perceive.run(
+                flows,
+                tracks,
+                Perceiver(VisionConfig()),
+                heartbeat=deps.heartbeat,
+                metrics=deps.metrics,
+                recorder=recording,
+            )
         )
         for i, valid in enumerate((False, True, True)):
             flows.put(flow_field(i, 1.0 + i / 30, valid=valid))

@@ -1,0 +1,91 @@
+"""tools/evaluate: scoring rules and a tiny synthetic run end to end."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from service.config import Config
+from tools import evaluate as ev
+
+KEYS = {"pd_frame", "pd_object", "fa_per_frame", "fps", "ms_per_frame", "frames", "by_motion"}
+
+
+def _truth(box: tuple[float, float, float, float], counted: bool = True) -> ev.TruthObject:
+    return ev.TruthObject("seq:1", box, counted)
+
+
+def test_a_report_overlapping_the_truth_is_a_detection() -> None:
+    """A reported box within the match margin of the truth counts as detected, not a false
+    alarm; a report far away is a false alarm."""
+    tally = ev.Tally()
+    truth = (100.0, 100.0, 10.0, 10.0)
+    ev.score_frame([(112.0, 100.0, 16.0, 16.0)], [_truth(truth)], tally)
+    ev.score_frame([(300.0, 300.0, 16.0, 16.0)], [_truth(truth)], tally)
+    assert (tally.counted, tally.detected, tally.false_alarms, tally.frames) == (2, 1, 1, 2)
+
+
+def test_an_uncounted_truth_is_neither_a_hit_nor_a_miss() -> None:
+    """Reporting an object that does not count (too small, too young) is not a false alarm."""
+    tally = ev.Tally()
+    ev.score_frame([(100.0, 100.0, 16.0, 16.0)], [_truth((100.0, 100.0, 3.0, 3.0), False)], tally)
+    assert (tally.counted, tally.false_alarms) == (0, 0)
+
+
+@pytest.fixture(scope="module")
+def tiny() -> dict[str, object]:
+    """Four 20-frame 320x240 synthetic sequences through the whole pipeline, with samples."""
+    sequences = ev.synthetic_sequences(4, 20, 320, 240)
+    return ev.evaluate(sequences, Config(), sweep=(3.0, 6.0), keep_samples=1)
+
+
+def test_evaluate_reports_the_keys(tiny: dict[str, object]) -> None:
+    """The JSON keys others read are there, with figures in range, per ego-motion too."""
+    assert tiny.keys() >= KEYS
+    assert tiny["frames"] == 80
+    assert tiny["sequences"] == 4
+    by_motion = tiny["by_motion"]
+    assert isinstance(by_motion, dict)
+    assert set(by_motion) == {"pan", "roll", "forward", "vibration"}
+    for group in by_motion.values():
+        assert {"pd_frame", "pd_object", "fa_per_frame", "frames"} <= group.keys()
+    assert tiny["fa_per_frame"] >= 0.0  # type: ignore[operator]
+    assert tiny["ms_per_frame"] > 0.0  # type: ignore[operator]
+
+
+def test_evaluate_breaks_down_by_sequence(tiny: dict[str, object]) -> None:
+    """Every sequence has its own row, and the rows add up to the total."""
+    rows = tiny["by_sequence"]
+    assert isinstance(rows, dict)
+    assert len(rows) == 4
+    assert sum(r["frames"] for r in rows.values()) == tiny["frames"]
+    assert sum(r["false_alarms"] for r in rows.values()) == tiny["false_alarms"]
+
+
+def test_evaluate_sweeps_k(tiny: dict[str, object]) -> None:
+    """The ROC has one point per K with the same keys as the totals."""
+    roc = tiny["roc"]
+    assert isinstance(roc, list)
+    assert [r["k_sigma"] for r in roc] == [3.0, 6.0]
+    assert all({"pd_frame", "fa_per_frame"} <= r.keys() for r in roc)
+
+
+def test_plots_are_written(tiny: dict[str, object], tmp_path: Path) -> None:
+    """The ROC and annotated sample frames land as PNGs."""
+    written = ev.write_plots(tiny, tmp_path, "synthetic")
+    names = [p.name for p in written]
+    assert "roc_synthetic.png" in names
+    assert any(n.startswith("synthetic_") for n in names)
+    assert all(p.stat().st_size > 0 for p in written)
+
+
+def test_the_cli_prints_json(capsys: pytest.CaptureFixture[str]) -> None:
+    """`python -m tools.evaluate --json` on a small suite exits 0 with the keys."""
+    import json
+
+    code = ev.main(
+        ["--json", "--sequences", "4", "--frames", "6", "--width", "160", "--height", "120"]
+    )
+    assert code == 0
+    assert json.loads(capsys.readouterr().out).keys() >= KEYS

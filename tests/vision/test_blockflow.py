@@ -1,0 +1,195 @@
+"""Block-matching flow: seeded synthetic shifts with a tolerance, identity, weights, bad input."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+
+from service.config import FlowConfig
+from service.vision.blockflow import BlockFlow, block_centers, block_flow, grid_shape
+
+F32 = NDArray[np.float32]
+CFG = FlowConfig()
+PAD = 40  # texture margin around the frames, larger than any shift used here
+
+
+def _texture(height: int, width: int, seed: int, blur: float = 1.5) -> F32:
+    """Smoothed random texture, about 30 grey levels of contrast around 128."""
+    rng = np.random.default_rng(seed)
+    raw = rng.random((height + 2 * PAD, width + 2 * PAD)).astype(np.float32)
+    tex = cv2.GaussianBlur(raw, (0, 0), blur)
+    return np.asarray((tex - tex.mean()) / tex.std() * 30.0 + 128.0, np.float32)
+
+
+def _pair(scene: F32, dx: float, dy: float, height: int, width: int) -> tuple[F32, F32]:
+    """(prev, cur) crops of ``scene`` where cur(x) = prev(x - (dx, dy)): flow (dx, dy)."""
+    shift = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]], np.float32)
+    moved = cv2.warpAffine(scene, shift, scene.shape[::-1], flags=cv2.INTER_CUBIC)
+    window = np.s_[PAD : PAD + height, PAD : PAD + width]
+    return scene[window].copy(), np.asarray(moved[window], np.float32).copy()
+
+
+def _inner(field: F32) -> F32:
+    """Blocks away from the frame border (no new content, no padding)."""
+    return field[1:-1, 1:-1]
+
+
+def _errors(bf: BlockFlow, dx: float, dy: float) -> F32:
+    return np.asarray(np.hypot(bf.u - dx, bf.v - dy), np.float32)
+
+
+def test_integer_shift_recovered() -> None:
+    """A textured frame shifted by whole pixels gives that vector in every inner block."""
+    prev, cur = _pair(_texture(96, 128, seed=1), 3.0, -2.0, 96, 128)
+    bf = block_flow(prev, cur, CFG)
+    assert float(_inner(_errors(bf, 3.0, -2.0)).max()) < 0.1
+
+
+def test_subpixel_shift_recovered() -> None:
+    """A sub-pixel shift is recovered to a tenth of a pixel in the inner blocks."""
+    prev, cur = _pair(_texture(96, 128, seed=2), 1.3, -0.6, 96, 128)
+    bf = block_flow(prev, cur, CFG)
+    err = _inner(_errors(bf, 1.3, -0.6))
+    assert float(np.median(err)) < 0.1
+    assert float(err.max()) < 0.2
+
+
+def test_identity_gives_zero_flow() -> None:
+    """A frame against itself gives zero flow everywhere, with full trust in texture."""
+    frame = _texture(96, 128, seed=3)[PAD : PAD + 96, PAD : PAD + 128].copy()
+    bf = block_flow(frame, frame, CFG)
+    assert float(np.abs(bf.u).max()) < 1e-3
+    assert float(np.abs(bf.v).max()) < 1e-3
+    assert float(np.median(bf.weight)) > 0.8
+
+
+def test_textured_distinct_block_weighs_near_one() -> None:
+    """Inner blocks of a well-textured, well-matched pair weigh near 1."""
+    prev, cur = _pair(_texture(96, 128, seed=4), 2.0, 1.0, 96, 128)
+    bf = block_flow(prev, cur, CFG)
+    assert float(np.median(_inner(bf.weight))) > 0.85
+
+
+def test_textureless_frame_weighs_little() -> None:
+    """A flat frame with sensor noise gives low weights everywhere."""
+    rng = np.random.default_rng(5)
+    prev = (128.0 + rng.normal(0.0, 0.5, (96, 128))).astype(np.float32)
+    cur = (128.0 + rng.normal(0.0, 0.5, (96, 128))).astype(np.float32)
+    assert float(block_flow(prev, cur, CFG).weight.max()) < 0.2
+
+
+def test_edge_only_image_weighs_little() -> None:
+    """Vertical stripes fix only the horizontal motion (aperture): every block weighs little."""
+    xs = np.arange(128 + 2 * PAD, dtype=np.float32)
+    stripes = np.tile(128.0 + 40.0 * np.sin(xs / 3.0), (96 + 2 * PAD, 1)).astype(np.float32)
+    prev, cur = _pair(stripes, 1.0, 2.0, 96, 128)
+    assert float(block_flow(prev, cur, CFG).weight.max()) < 0.1
+
+
+def test_entered_content_weighs_nothing() -> None:
+    """Blocks whose content came into view (more than half the block) weigh about 0."""
+    prev, cur = _pair(_texture(96, 128, seed=6), 6.0, 0.0, 96, 128)
+    bf = block_flow(prev, cur, CFG)
+    assert float(bf.weight[:, 0].max()) < 0.05
+    assert float(np.median(bf.weight[:, 1:])) > 0.8
+
+
+def test_border_blocks_when_size_is_not_a_multiple_of_the_block() -> None:
+    """Partial blocks on the right and bottom get the grid shape and the right vectors."""
+    height, width = 100, 130  # 8-px blocks: 13 x 17, the last row and column partial
+    prev, cur = _pair(_texture(height, width, seed=7), -2.0, -1.5, height, width)
+    bf = block_flow(prev, cur, CFG)
+    assert bf.u.shape == grid_shape(height, width, CFG.block_px) == (13, 17)
+    assert float(_errors(bf, -2.0, -1.5)[-1, :-1].max()) < 0.3  # bottom row
+    assert float(_errors(bf, -2.0, -1.5)[:-1, -1].max()) < 0.3  # right column
+    xs, ys = block_centers(height, width, CFG.block_px)
+    assert xs[-1] == pytest.approx((16 * 8 + 130) / 2.0 - 0.5)
+    assert ys[-1] == pytest.approx((12 * 8 + 100) / 2.0 - 0.5)
+
+
+def test_prior_follows_motion_beyond_search_range() -> None:
+    """A motion beyond the hierarchical search's reach is found from last frame's vectors."""
+    height, width, dx = 96, 128, 22.0
+    prev, cur = _pair(_texture(height, width, seed=8), dx, 0.0, height, width)
+    rows, cols = grid_shape(height, width, CFG.block_px)
+    prior = np.broadcast_to(np.array([dx - 0.4, 0.3], np.float32), (rows, cols, 2)).copy()
+    lost = block_flow(prev, cur, CFG)
+    found = block_flow(prev, cur, CFG, prior=prior)
+    # Blocks 3+ columns in see content that was in the previous frame.
+    assert float(np.median(_errors(lost, dx, 0.0)[1:-1, 3:])) > 3.0
+    assert float(np.median(_errors(found, dx, 0.0)[1:-1, 3:])) < 0.1
+
+
+def test_predicted_follows_motion_beyond_search_range() -> None:
+    """The global-motion prediction alone, too, lets the search follow a large motion."""
+    height, width, dy = 96, 128, -18.0
+    prev, cur = _pair(_texture(height, width, seed=9), 0.0, dy, height, width)
+    rows, cols = grid_shape(height, width, CFG.block_px)
+    predicted = np.broadcast_to(np.array([0.5, dy + 0.5], np.float32), (rows, cols, 2)).copy()
+    found = block_flow(prev, cur, CFG, predicted=predicted)
+    assert float(np.median(_errors(found, 0.0, dy)[1:-4, 1:-1])) < 0.1
+
+
+@pytest.mark.parametrize("method", ["parabola", "equiangular", "none"])
+def test_sad_fit_methods_recover_a_shift(method: str) -> None:
+    """The SAD-minimum fits (and no sub-pixel step) find an integer shift too."""
+    prev, cur = _pair(_texture(96, 128, seed=10), -3.0, 2.0, 96, 128)
+    bf = block_flow(prev, cur, FlowConfig(subpixel=method))
+    assert float(np.median(_inner(_errors(bf, -3.0, 2.0)))) < 0.15
+
+
+def test_output_is_float32_per_block() -> None:
+    """Every per-block output is a float32 (rows, cols) array; weights in [0, 1]."""
+    prev, cur = _pair(_texture(64, 80, seed=11), 1.0, 1.0, 64, 80)
+    bf = block_flow(prev, cur, CFG)
+    for field in (bf.u, bf.v, bf.weight, bf.sad):
+        assert field.dtype == np.float32
+        assert field.shape == (8, 10)
+    assert bf.vectors.shape == (8, 10, 2)
+    assert float(bf.weight.min()) >= 0.0
+    assert float(bf.weight.max()) <= 1.0
+
+
+@pytest.mark.parametrize(
+    ("prev", "cur", "message"),
+    [
+        (np.zeros((64, 64), np.uint8), np.zeros((64, 64), np.float32), "prev must be float32"),
+        (np.zeros((64, 64), np.float32), np.zeros((64, 64), np.float64), "cur must be float32"),
+        (np.zeros((64, 64, 3), np.float32), np.zeros((64, 64, 3), np.float32), "prev must be"),
+        (np.zeros((64, 64), np.float32), np.zeros((64, 72), np.float32), "differ"),
+        (np.zeros((4, 64), np.float32), np.zeros((4, 64), np.float32), "smaller than one"),
+        ([[0.0]], np.zeros((64, 64), np.float32), "prev must be a numpy array"),
+    ],
+)
+def test_bad_images_raise_value_error_naming_the_input(
+    prev: object, cur: object, message: str
+) -> None:
+    """Wrong types, dtypes and shapes raise ValueError saying which input is wrong."""
+    with pytest.raises(ValueError, match=message):
+        block_flow(prev, cur, CFG)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("name", ["prior", "predicted"])
+def test_bad_candidate_field_raises_value_error_naming_it(name: str) -> None:
+    """A prior or prediction of the wrong grid shape raises ValueError naming it."""
+    frame = np.zeros((64, 64), np.float32)
+    with pytest.raises(ValueError, match=name):
+        block_flow(frame, frame, CFG, **{name: np.zeros((3, 3, 2), np.float32)})
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    dx=st.floats(-7.0, 7.0),
+    dy=st.floats(-7.0, 7.0),
+    seed=st.integers(0, 2**16),
+)
+def test_random_shift_of_texture_is_recovered(dx: float, dy: float, seed: int) -> None:
+    """Property: any shift within the search range of a textured pair is recovered."""
+    prev, cur = _pair(_texture(64, 96, seed=seed), dx, dy, 64, 96)
+    err = _inner(_errors(block_flow(prev, cur, CFG), dx, dy))
+    assert float(np.median(err)) < 0.1
+    assert float(np.quantile(err, 0.9)) < 0.3

@@ -1,0 +1,218 @@
+"""Detection: the threshold T_V = |mu| + K sigma on residual speed, clustering, the vetoes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+
+from service.config import DetectConfig, VisionConfig
+from service.messages import EgoMotion, FlowField
+from service.vision.detect import Change, DetectorState, detect
+from service.vision.egomotion import no_motion
+from service.vision.pipeline import Pipeline
+
+F32 = NDArray[np.float32]
+BLOCK = 16
+
+
+def _field(u: F32, v: F32, weight: F32, shape: tuple[int, int] | None = None) -> FlowField:
+    rows, cols = u.shape
+    h, w = shape if shape is not None else (rows * BLOCK, cols * BLOCK)
+    xs = np.minimum(np.arange(cols) * BLOCK + BLOCK / 2 - 0.5, w - 1).astype(np.float32)
+    ys = np.minimum(np.arange(rows) * BLOCK + BLOCK / 2 - 0.5, h - 1).astype(np.float32)
+    return FlowField(
+        0,
+        0.0,
+        True,
+        u.astype(np.float32),
+        v.astype(np.float32),
+        weight.astype(np.float32),
+        xs,
+        ys,
+        BLOCK,
+        (h, w),
+    )
+
+
+def _still(rows: int = 30, cols: int = 40) -> tuple[F32, F32, F32]:
+    """A still, well-textured scene with 0.1 px of flow noise."""
+    rng = np.random.default_rng(0)
+    u = rng.normal(0.0, 0.1, (rows, cols)).astype(np.float32)
+    v = rng.normal(0.0, 0.1, (rows, cols)).astype(np.float32)
+    return u, v, np.full((rows, cols), 0.8, np.float32)
+
+
+def _identity() -> EgoMotion:
+    return EgoMotion("homography", np.eye(3), True, 1.0, 0.1)
+
+
+def _warm(cfg: DetectConfig, frames: int = 20) -> DetectorState:
+    """Statistics after some frames of the still scene."""
+    state = DetectorState()
+    for _ in range(frames):
+        _, _, state, _ = detect(_field(*_still()), _identity(), cfg, state)
+    return state
+
+
+def test_no_motion_gives_no_detection() -> None:
+    """A still camera over a still scene detects nothing, frame after frame."""
+    cfg = DetectConfig()
+    state = DetectorState()
+    for _ in range(30):
+        objects, _, state, _ = detect(_field(*_still()), _identity(), cfg, state)
+        assert objects == ()
+
+
+def test_a_moving_block_group_is_one_object() -> None:
+    """Four blocks moving 3 px/frame against a still background merge into one detection with
+    their centre and velocity."""
+    cfg = DetectConfig()
+    u, v, w = _still()
+    u[10:12, 20:22] += 3.0
+    objects, threshold, _, _ = detect(_field(u, v, w), _identity(), cfg, _warm(cfg))
+    assert len(objects) == 1
+    (obj,) = objects
+    assert obj.area_blocks == 4
+    assert obj.bbox_px == (320, 160, 32, 32)
+    assert obj.center_px == pytest.approx((335.5, 175.5), abs=3.0)
+    assert obj.velocity_px_per_frame[0] == pytest.approx(3.0, abs=0.3)
+    assert threshold >= cfg.min_speed_px_per_frame
+
+
+def test_a_poorly_textured_block_must_move_more() -> None:
+    """The same residual counts in full on a textured block, not on a faint one."""
+    cfg = DetectConfig()
+    u, v, w = _still()
+    u[10, 10] += 1.5
+    u[20, 30] += 1.5
+    w[20, 30] = 0.2
+    objects, _, _, _ = detect(_field(u, v, w), _identity(), cfg, _warm(cfg))
+    assert [o.center_px for o in objects] == [pytest.approx((167.5, 167.5), abs=1.0)]
+
+
+def test_a_block_the_ego_motion_explains_is_vetoed() -> None:
+    """A block whose flow says it moves, but whose compensated difference is no larger than
+    its surroundings', is a mismatch, not an object."""
+    cfg = DetectConfig()
+    u, v, w = _still()
+    u[10, 10] += 3.0
+    u[20, 30] += 3.0
+    peak = np.full(u.shape, 2.0, np.float32)
+    peak[10, 10] = 20.0  # changed: something is there that the background does not explain
+    change = Change(mean=(peak / 2).astype(np.float32), peak=peak)
+    objects, _, _, _ = detect(_field(u, v, w), _identity(), cfg, _warm(cfg), change=change)
+    assert [o.center_px for o in objects] == [pytest.approx((167.5, 167.5), abs=1.0)]
+
+
+def test_blank_sky_statistics_are_not_the_object() -> None:
+    """With only the object's blocks trusted (open sky), the threshold stays near its prior
+    instead of becoming the object's own speed."""
+    cfg = DetectConfig()
+    u = np.zeros((30, 40), np.float32)
+    v = np.zeros_like(u)
+    w = np.zeros_like(u)
+    u[14:16, 19:21], w[14:16, 19:21] = 1.5, 0.8
+    state = DetectorState()
+    hits = 0
+    for _ in range(20):
+        objects, threshold, state, _ = detect(_field(u, v, w), no_motion(), cfg, state)
+        hits += len(objects)
+        assert threshold < 1.5
+    assert hits == 20
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    rows=st.integers(2, 12),
+    cols=st.integers(2, 12),
+    h_extra=st.integers(0, BLOCK - 1),
+    w_extra=st.integers(0, BLOCK - 1),
+    seed=st.integers(0, 2**16),
+)
+def test_detections_never_leave_the_frame(
+    rows: int, cols: int, h_extra: int, w_extra: int, seed: int
+) -> None:
+    """Whatever the field (clipped edge blocks included), boxes and centres lie in the frame."""
+    rng = np.random.default_rng(seed)
+    h, w = (rows - 1) * BLOCK + 1 + h_extra, (cols - 1) * BLOCK + 1 + w_extra
+    u = rng.normal(0.0, 4.0, (rows, cols)).astype(np.float32)
+    v = rng.normal(0.0, 4.0, (rows, cols)).astype(np.float32)
+    weight = rng.uniform(0.0, 1.0, (rows, cols)).astype(np.float32)
+    cfg = DetectConfig(max_area_fraction=1.0)
+    objects, _, _, _ = detect(_field(u, v, weight, (h, w)), _identity(), cfg, DetectorState())
+    for o in objects:
+        x, y, bw, bh = o.bbox_px
+        assert x >= 0
+        assert y >= 0
+        assert bw > 0
+        assert bh > 0
+        assert x + bw <= w
+        assert y + bh <= h
+        assert 0.0 <= o.center_px[0] <= w - 1
+        assert 0.0 <= o.center_px[1] <= h - 1
+
+
+def _overlaps(a: tuple[float, ...], b: tuple[float, ...], margin: float = 8.0) -> bool:
+    return (
+        a[0] < b[0] + b[2] + margin
+        and b[0] - margin < a[0] + a[2]
+        and a[1] < b[1] + b[3] + margin
+        and b[1] - margin < a[1] + a[3]
+    )
+
+
+# One scenario per ego-motion (seeded), an intruder of 6-20 px crossing the sky at speeds the
+# block search resolves at 320x240 (objects much faster than a block per frame, or much smaller
+# than one, are the block flow's limits, not the detector's).
+@pytest.mark.parametrize(
+    ("ego_motion", "seed"), [("pan", 1), ("roll", 0), ("forward", 2), ("vibration", 3)]
+)
+def test_one_moving_object_is_detected_over_each_ego_motion(ego_motion: str, seed: int) -> None:
+    """A rendered intruder against the sky is a confirmed, detected track in most frames of a
+    short 320x240 sequence, whatever the camera does."""
+    from service.sim.suite import SequenceSpec, render_sequence
+
+    spec = SequenceSpec(
+        seed=seed,
+        ego_motion=ego_motion,
+        scene="sky",
+        n_frames=24,
+        width=320,
+        height=240,
+        n_objects=1,
+        noise_sigma=1.0,
+        brightness_drift=0.0,
+    )
+    pipe = Pipeline(VisionConfig())
+    found = counted = 0
+    for k, frame in enumerate(render_sequence(spec)):
+        tracks = pipe.step(frame.image, k, k / spec.fps).tracks
+        if k < 8 or not frame.objects:
+            continue
+        truth = frame.objects[0].bbox_px
+        counted += 1
+        found += any(
+            t.confirmed
+            and t.last_detection is not None
+            and _overlaps(t.last_detection.bbox_px, truth)
+            for t in tracks.tracks
+        )
+    assert counted >= 8
+    assert found >= 0.75 * counted
+
+
+def test_residual_along_an_edge_is_not_significant() -> None:
+    """On a vertical edge (texture only across x) a vertical residual is the aperture
+    problem, not motion; the same residual across the edge is detected."""
+    cfg = DetectConfig()
+    u, v, w = _still()
+    tensor = np.zeros((*u.shape, 3), np.float32)
+    tensor[..., 0] = tensor[..., 2] = 10.0  # isotropic texture everywhere ...
+    tensor[10, 10] = tensor[20, 30] = (10.0, 0.0, 0.01)  # ... but two blocks on vertical edges
+    v[10, 10] += 1.5  # along its edge
+    u[20, 30] += 1.5  # across its edge
+    objects, _, _, _ = detect(_field(u, v, w), _identity(), cfg, _warm(cfg), tensor=tensor)
+    assert [o.center_px for o in objects] == [pytest.approx((487.5, 327.5), abs=1.0)]

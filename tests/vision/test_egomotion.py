@@ -1,0 +1,135 @@
+"""Ego-motion: the robust fit of the camera's own motion to a weighted block flow field."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from service.config import EgoMotionConfig
+from service.messages import EgoMotion
+from service.vision.egomotion import fit_egomotion, predict
+
+W, H, BLOCK = 640, 480, 16
+F64 = NDArray[np.float64]
+
+
+def _grid() -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    xs = (np.arange(W // BLOCK) * BLOCK + BLOCK / 2 - 0.5).astype(np.float32)
+    ys = (np.arange(H // BLOCK) * BLOCK + BLOCK / 2 - 0.5).astype(np.float32)
+    return xs, ys
+
+
+def _field(
+    matrix: F64, noise_px: float = 0.0, seed: int = 0
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The block flow (u, v) that ``matrix`` (current -> previous) gives, plus noise."""
+    xs, ys = _grid()
+    gx, gy = np.meshgrid(xs, ys)
+    u, v = predict(matrix, gx, gy)
+    rng = np.random.default_rng(seed)
+    u = u + rng.normal(0.0, noise_px, u.shape)
+    v = v + rng.normal(0.0, noise_px, v.shape)
+    return u.astype(np.float32), v.astype(np.float32)
+
+
+def _fit(
+    u: NDArray[np.float32],
+    v: NDArray[np.float32],
+    weight: NDArray[np.float32],
+    cfg: EgoMotionConfig | None = None,
+) -> EgoMotion:
+    xs, ys = _grid()
+    return fit_egomotion(
+        u, v, weight, xs, ys, cfg or EgoMotionConfig(), norm_px=0.5 * float(np.hypot(W, H))
+    )
+
+
+def _flow_error(fitted: F64, truth: F64) -> float:
+    """Largest difference (px/frame) between the flows two models predict over the frame."""
+    xs, ys = _grid()
+    gx, gy = np.meshgrid(xs, ys)
+    fu, fv = predict(fitted, gx, gy)
+    tu, tv = predict(truth, gx, gy)
+    return float(np.hypot(fu - tu, fv - tv).max())
+
+
+def _rotation(deg: float, focal_px: float = 450.0, yaw_deg: float = 0.0) -> F64:
+    """K R K^-1 for a camera rotating by ``deg`` about its optical axis (and a little yaw)."""
+    k = np.array([[focal_px, 0, W / 2], [0, focal_px, H / 2], [0, 0, 1.0]])
+    a, b = np.radians(deg), np.radians(yaw_deg)
+    roll = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+    yaw = np.array([[np.cos(b), 0, np.sin(b)], [0, 1.0, 0], [-np.sin(b), 0, np.cos(b)]])
+    m = k @ roll @ yaw @ np.linalg.inv(k)
+    return np.asarray(m / m[2, 2], np.float64)
+
+
+def _zoom(scale: float, x0: float, y0: float) -> F64:
+    """Current -> previous for content growing by ``scale`` about (x0, y0)."""
+    return np.array(
+        [[1 / scale, 0, x0 * (1 - 1 / scale)], [0, 1 / scale, y0 * (1 - 1 / scale)], [0, 0, 1.0]]
+    )
+
+
+def test_pure_rotation_is_fitted_by_the_homography() -> None:
+    """A camera rotating about its axis (with some yaw) is recovered to a hundredth of a pixel."""
+    truth = _rotation(1.2, yaw_deg=0.8)
+    u, v = _field(truth)
+    ego = _fit(u, v, np.full(u.shape, 0.8, np.float32))
+    assert ego.valid
+    assert ego.model == "homography"
+    assert _flow_error(ego.matrix, truth) < 0.01
+
+
+@pytest.mark.parametrize("model", ["affine", "homography"])
+def test_zoom_about_a_point_is_fitted(model: str) -> None:
+    """Forward flight's zoom about the focus of expansion is fitted by either model, in noise."""
+    truth = _zoom(1.02, 250.0, 300.0)
+    u, v = _field(truth, noise_px=0.2, seed=1)
+    ego = _fit(
+        u, v, np.full(u.shape, 0.8, np.float32), EgoMotionConfig.model_validate({"model": model})
+    )
+    assert ego.valid
+    assert _flow_error(ego.matrix, truth) < 0.1
+
+
+def test_textureless_field_is_not_valid() -> None:
+    """Blocks that all weigh little (open sky) give no motion: valid False and the identity."""
+    u, v = _field(_zoom(1.02, 320.0, 240.0))
+    ego = _fit(u, v, np.full(u.shape, 0.01, np.float32))
+    assert not ego.valid
+    assert np.array_equal(ego.matrix, np.eye(3))
+
+
+def test_a_moving_object_does_not_bias_the_fit() -> None:
+    """A compact group of blocks moving their own way is an outlier, however well textured."""
+    truth = _rotation(0.5)
+    u, v = _field(truth, noise_px=0.1, seed=2)
+    weight = np.full(u.shape, 0.3, np.float32)
+    u[10:14, 20:24] += 6.0  # a 64 x 64 px object moving right, weighing three times as much
+    weight[10:14, 20:24] = 0.9
+    ego = _fit(u, v, weight)
+    assert ego.valid
+    assert _flow_error(ego.matrix, truth) < 0.1
+
+
+def test_a_followed_target_over_a_strip_of_ground_is_not_background() -> None:
+    """Ground only in the bottom rows and a textured target the camera follows: the motion is
+    the ground's, not a model bent to fit both."""
+    u = np.zeros((H // BLOCK, W // BLOCK), np.float32)
+    v = np.zeros_like(u)
+    weight = np.zeros_like(u)
+    u[-3:, :], weight[-3:, :] = -2.0, 0.5  # ground strip panning left
+    u[12:15, 18:22], weight[12:15, 18:22] = 0.0, 0.9  # the target, still in the image
+    ego = _fit(u, v, weight)
+    assert ego.valid
+    xs, ys = _grid()
+    pu, _ = predict(ego.matrix, xs[20:21], ys[13:14])
+    assert pu[0] == pytest.approx(-2.0, abs=0.3)  # the target moves 2 px/frame against it
+
+
+def test_the_fit_is_deterministic() -> None:
+    """The same field gives the same matrix (the sampled hypotheses are seeded)."""
+    u, v = _field(_rotation(0.7), noise_px=0.5, seed=3)
+    weight = np.random.default_rng(4).uniform(0.1, 0.9, u.shape).astype(np.float32)
+    assert np.array_equal(_fit(u, v, weight).matrix, _fit(u, v, weight).matrix)

@@ -1,0 +1,142 @@
+"""The vision pipeline end to end: bad input is refused by name, flow carries the ego-motion."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from service.config import VisionConfig
+from service.errors import FrameError
+from service.messages import FlowField
+from service.vision.pipeline import CompensatedFlow, FlowEstimator, Perceiver, Pipeline
+
+REAL_CLIP = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "svanstrom_visible"
+
+
+def _texture(h: int = 120, w: int = 160, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.uint8), (0, 0), 1.5)
+
+
+@pytest.mark.parametrize(
+    ("image", "problem"),
+    [
+        (np.zeros((120, 160), np.int32), "dtype int32"),
+        (np.zeros((120, 160, 2), np.uint8), "got 2"),
+        (np.full((120, 160), np.nan, np.float32), "NaN"),
+    ],
+    ids=["wrong-dtype", "wrong-channels", "nan-float"],
+)
+def test_bad_frame_raises_naming_the_frame_and_the_problem(image: np.ndarray, problem: str) -> None:
+    """A frame the core cannot take raises FrameError (a ValueError) saying which and why."""
+    pipe = Pipeline(VisionConfig())
+    pipe.step(_texture(), 0, 0.0)
+    with pytest.raises(ValueError, match=problem) as info:
+        pipe.step(image, 7, 7 / 30)
+    assert isinstance(info.value, FrameError)
+    assert "frame 7" in str(info.value)
+
+
+def test_size_change_mid_stream_raises() -> None:
+    """A frame of another size than the stream's is refused, with both sizes in the message."""
+    pipe = Pipeline(VisionConfig())
+    pipe.step(_texture(), 0, 0.0)
+    message = r"frame 1: size changed mid-stream from 160x120 to 80x60"
+    with pytest.raises(FrameError, match=message):
+        pipe.step(_texture(60, 80), 1, 1 / 30)
+
+
+def test_first_frame_gives_an_invalid_flow() -> None:
+    """Nothing to compare the first frame with: its flow, detections and tracks are not valid."""
+    result = Pipeline(VisionConfig()).step(_texture(), 0, 0.0)
+    assert not result.detections.valid
+    assert not result.tracks.valid
+
+
+def test_flow_carries_the_ego_motion_and_the_compensated_difference() -> None:
+    """A 2 px pan of a textured scene: the flow step fits the pan and, warped by it, the
+    previous frame matches the current one nearly everywhere."""
+    big = _texture(140, 200)
+    flow = FlowEstimator(VisionConfig())
+    flow.step(big[10:130, 20:180], 0, 0.0)
+    field = flow.step(big[10:130, 18:178], 1, 1 / 30)  # content moves right by 2 px
+    assert isinstance(field, CompensatedFlow)
+    assert field.ego is not None
+    assert field.ego.valid
+    assert field.ego.matrix[0, 2] == pytest.approx(-2.0, abs=0.2)
+    assert field.change is not None
+    assert float(np.median(field.change)) < 1.0
+
+
+def test_a_plain_flow_field_is_perceived_too() -> None:
+    """The perceive step fits the ego-motion itself when handed a plain FlowField."""
+    rows, cols = 15, 20
+    zeros = np.zeros((rows, cols), np.float32)
+    field = FlowField(
+        1,
+        0.0,
+        True,
+        zeros,
+        zeros,
+        np.full((rows, cols), 0.8, np.float32),
+        (np.arange(cols) * 16 + 7.5).astype(np.float32),
+        (np.arange(rows) * 16 + 7.5).astype(np.float32),
+        16,
+        (240, 320),
+    )
+    result = Perceiver(VisionConfig()).step(field)
+    assert result.detections.ego.valid
+    assert result.detections.objects == ()
+
+
+def test_still_textured_scene_gives_no_tracks() -> None:
+    """Identity: a still camera over a still scene (with sensor noise) reports nothing."""
+    rng = np.random.default_rng(1)
+    base = _texture(240, 320).astype(np.float32)
+    pipe = Pipeline(VisionConfig())
+    for k in range(20):
+        frame = np.clip(base + rng.normal(0, 2.0, base.shape), 0, 255).astype(np.uint8)
+        tracks = pipe.step(frame, k, k / 30).tracks
+    assert tracks.tracks == ()
+
+
+@pytest.mark.data
+def test_a_real_drone_is_detected() -> None:
+    """On a real clip (a drone over fields and trees, still camera) the target is reported."""
+    clip = REAL_CLIP / "V_DRONE_001.mp4"
+    if not clip.exists():
+        pytest.skip(f"{clip} not found: the real clips live in ../shared/data (see its README)")
+    boxes: dict[int, tuple[float, float, float, float]] = {}
+    for line in clip.with_name("V_DRONE_001_boxes.csv").read_text().splitlines()[1:]:
+        fields = line.split(",")
+        if fields[1].strip() == "1":
+            bx, by, bw, bh = (float(v) for v in fields[2:6])
+            boxes[int(fields[0])] = (bx - 1, by - 1, bw, bh)
+    cap = cv2.VideoCapture(str(clip))
+    pipe = Pipeline(VisionConfig())
+    hits = counted = 0
+    try:
+        for k in range(60):
+            ok, image = cap.read()
+            assert ok
+            tracks = pipe.step(image, k, k / 30).tracks
+            if k < 10 or k not in boxes:
+                continue
+            x, y, w, h = boxes[k]
+            counted += 1
+            hits += any(
+                t.confirmed
+                and t.last_detection is not None
+                and t.bbox_px[0] < x + w + 8
+                and x - 8 < t.bbox_px[0] + t.bbox_px[2]
+                and t.bbox_px[1] < y + h + 8
+                and y - 8 < t.bbox_px[1] + t.bbox_px[3]
+                for t in tracks.tracks
+            )
+    finally:
+        cap.release()
+    assert counted > 0
+    assert hits >= 0.5 * counted

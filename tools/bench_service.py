@@ -1,0 +1,472 @@
+"""The daemon's own cost: capture-to-decision latency, CPU, memory, drops, /healthz latency.
+
+    python -m tools.bench_service [--json] [--seconds S] [--width W --height H --fps F]
+
+Runs the real service (``service.app.App``: every stage, channel, the health server, the decision
+core; vehicle "none") in this process, in two phases of ``--seconds`` each, after a warm-up:
+
+- ``paced``: the synthetic camera (rendered on a `ScriptedFlight`, intruders crossing) at
+  ``--fps`` (30) and ``--width x --height`` (640x480): the service as it runs on a drone.
+- ``max_rate``: an unpaced in-memory camera replaying pre-rendered synthetic frames as fast as
+  the capture stage can take them: the latest-wins channels must drop frames, never queue them,
+  and the latency must stay bounded; /healthz must stay responsive.
+
+Measured over the window only (not start-up):
+- ``latency_ms``: now - frame.t_capture when the decide stage has decided on the frame (t_capture
+  is stamped at grab), p50/p99/max over every decided frame.
+- ``cpu_percent``: process CPU time (getrusage, all threads) / wall time, in percent of ONE core.
+  It includes the synthetic camera's rendering, which a real camera does not cost; that share
+  (``camera_cpu_percent``, the reading thread's CPU time) and the rest (``service_cpu_percent``,
+  the /healthz client thread's own CPU also taken out) are reported beside it.
+- ``rss_mb``: peak resident set size of the phase's process (getrusage ru_maxrss; each phase
+  runs in a fresh interpreter). ``camera_rss_mb`` is what opening the camera and its first read
+  added (the synthetic world's textures, or the replayed frames), ``service_rss_mb`` the rest.
+- ``fps_in`` / ``fps_processed``: frames captured / decided per second; ``dropped``: frames
+  replaced unread in the frame, flow and tracks channels.
+- ``healthz_ms_p99``: GET /healthz over loopback HTTP from a client thread, 20 per second.
+- ``stage_ms``: per-stage time (flow, perceive) p50/p99.
+
+``--json`` prints the paced phase's figures at the top level (``latency_ms`` {p50, p99, max},
+``cpu_percent``, ``rss_mb``, ``fps_in``, ``fps_processed``, ``dropped``, ...) except
+``healthz_ms_p99``, which is the max-rate phase's (the loop's responsiveness under the heaviest
+load); both phases in full under ``phases``, with the targets and whether each was met.
+Other processes on the machine change every figure: ``load_avg_start`` records the load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import http.client
+import json
+import os
+import resource
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from service.app import App, CameraEvents, ScriptedFlight, TelemetryView, open_default_camera
+from service.camera.sources import FrameSource
+from service.camera.synthetic import SyntheticSource
+from service.config import CameraConfig, Config, LoggingConfig, config_from_mapping
+from service.health import Metrics
+from service.logs import configure_logging
+from service.messages import Frame
+
+TARGETS = {"latency_p99_ms": 15.0, "cpu_percent": 30.0, "rss_mb": 250.0}
+WARMUP_S = 2.0
+HEALTHZ_PERIOD_S = 0.05
+REPLAY_FRAMES = 32
+PHASES = ("paced", "max_rate")
+START_TIMEOUT_S = 60.0
+
+
+class SampledMetrics(Metrics):
+    """Metrics that also keep every capture-to-decision and stage latency, for percentiles."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.decision_s: list[float] = []
+        self.stage_s: dict[str, list[float]] = {}
+
+    def observe_decision_latency(self, seconds: float) -> None:
+        super().observe_decision_latency(seconds)
+        self.decision_s.append(seconds)
+
+    def observe_stage_latency(self, stage: str, seconds: float) -> None:
+        super().observe_stage_latency(stage, seconds)
+        self.stage_s.setdefault(stage, []).append(seconds)
+
+
+class MeteredSource:
+    """A FrameSource that meters its reads: CPU time (in the reading thread) and delay.
+
+    The synthetic camera stamps a frame when it samples the scene, then renders it (~10 ms at
+    640x480), which a real camera does in its sensor and driver before the grab. So the frame is
+    stamped again here, as it is delivered, the moment a real camera's grab would stamp it:
+    ``latency_ms`` is the service's own. ``delays_s`` keeps what each render took.
+    """
+
+    def __init__(self, inner: FrameSource, rss_before_open_mb: float) -> None:
+        self.inner = inner
+        self.cpu_s = 0.0
+        self.delays_s: list[float] = []
+        self.fps = getattr(inner, "fps", None)
+        self._rss_before_mb = rss_before_open_mb
+        self.rss_mb: float | None = None  # what opening and the first read added (textures)
+
+    def read(self) -> Frame | None:
+        t0 = time.thread_time()
+        try:
+            frame = self.inner.read()
+        finally:
+            self.cpu_s += time.thread_time() - t0
+        if self.rss_mb is None:
+            self.rss_mb = _rss_now_mb() - self._rss_before_mb
+        if frame is None:
+            return None
+        delivered = time.monotonic()
+        self.delays_s.append(delivered - frame.t_capture)
+        return dataclasses.replace(frame, t_capture=delivered)
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def describe(self) -> str:
+        return self.inner.describe()
+
+
+class ReplaySource:
+    """Pre-rendered frames replayed in a loop, unpaced: the fastest camera there can be."""
+
+    def __init__(self, images: Sequence[np.ndarray[Any, np.dtype[np.uint8]]]) -> None:
+        self._images = list(images)
+        self._next = 0
+        self._closed = False
+
+    def read(self) -> Frame | None:
+        if self._closed:
+            return None
+        image = self._images[self._next % len(self._images)]
+        frame = Frame(self._next, time.monotonic(), True, image, "replay")
+        self._next += 1
+        return frame
+
+    def close(self) -> None:
+        self._closed = True
+
+    def describe(self) -> str:
+        return f"replay of {len(self._images)} synthetic frames (unpaced)"
+
+
+def _replay_camera(
+    cfg: CameraConfig, _on_event: CameraEvents, telemetry: TelemetryView
+) -> FrameSource:
+    flight = ScriptedFlight(cfg, telemetry)
+    source = SyntheticSource(
+        cfg, pose=flight.pose, intruders=flight.intruders, seed=cfg.synthetic_seed, pace=False
+    )
+    images = []
+    for _ in range(REPLAY_FRAMES):
+        frame = source.read()
+        assert frame is not None
+        images.append(frame.image)
+    return ReplaySource(images)
+
+
+class HealthzClient(threading.Thread):
+    """GET /healthz every HEALTHZ_PERIOD_S over one keep-alive loopback connection."""
+
+    def __init__(self, host: str, port: int) -> None:
+        super().__init__(name="healthz-client", daemon=True)
+        self._host, self._port = host, port
+        self.stop = threading.Event()
+        self.measuring = threading.Event()
+        self.samples_s: list[float] = []
+        self.failures = 0
+        self.cpu_s = 0.0
+
+    def run(self) -> None:
+        conn = http.client.HTTPConnection(self._host, self._port, timeout=5.0)
+        while not self.stop.is_set():
+            t0 = time.perf_counter()
+            cpu0 = time.thread_time()
+            try:
+                conn.request("GET", "/healthz")
+                response = conn.getresponse()
+                response.read()
+                ok = response.status in (200, 503)  # an answer is what is timed here
+            except (OSError, http.client.HTTPException):
+                ok = False
+                conn.close()
+                conn = http.client.HTTPConnection(self._host, self._port, timeout=5.0)
+            elapsed = time.perf_counter() - t0
+            self.cpu_s += time.thread_time() - cpu0  # the client's own cost, taken out
+            if self.measuring.is_set():
+                if ok:
+                    self.samples_s.append(elapsed)
+                else:
+                    self.failures += 1
+            self.stop.wait(HEALTHZ_PERIOD_S)
+        conn.close()
+
+
+def _percentiles_ms(samples_s: Iterable[float]) -> dict[str, float | int | None]:
+    values = np.asarray(list(samples_s), dtype=np.float64) * 1e3
+    if values.size == 0:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    return {
+        "p50": round(float(np.percentile(values, 50)), 3),
+        "p99": round(float(np.percentile(values, 99)), 3),
+        "max": round(float(values.max()), 3),
+        "n": int(values.size),
+    }
+
+
+def _cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+def _rss_now_mb() -> float:
+    with open("/proc/self/status", encoding="ascii") as status:
+        for line in status:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+@dataclass
+class _Counters:
+    wall_s: float
+    cpu_s: float
+    camera_cpu_s: float
+    client_cpu_s: float
+    captured: int
+    decided: int
+    dropped: dict[str, int] = field(default_factory=dict)
+    n_latency: int = 0
+    n_delay: int = 0
+    n_stage: dict[str, int] = field(default_factory=dict)
+
+
+def _counters(
+    app: App, metrics: SampledMetrics, source: MeteredSource, client: HealthzClient
+) -> _Counters:
+    beats = app.heartbeat.snapshot()
+    return _Counters(
+        wall_s=time.perf_counter(),
+        cpu_s=_cpu_s(),
+        camera_cpu_s=source.cpu_s,
+        client_cpu_s=client.cpu_s,
+        captured=beats["capture"].frames,
+        decided=beats["decide"].frames,
+        dropped={ch.name: ch.statistics().dropped for ch in (app.frames, app.flows, app.tracks)},
+        n_latency=len(metrics.decision_s),
+        n_delay=len(source.delays_s),
+        n_stage={stage: len(s) for stage, s in metrics.stage_s.items()},
+    )
+
+
+async def run_phase(name: str, cfg: Config, seconds: float) -> dict[str, Any]:
+    """Run the service for ``seconds`` after start-up and warm-up, and measure that window."""
+    sources: list[MeteredSource] = []
+
+    def camera(c: CameraConfig, on_event: CameraEvents, telemetry: TelemetryView) -> FrameSource:
+        before = _rss_now_mb()
+        opener = _replay_camera if name == "max_rate" else open_default_camera
+        sources.append(MeteredSource(opener(c, on_event, telemetry), before))
+        return sources[0]
+
+    app = App(cfg, camera=camera, metrics_class=SampledMetrics, handle_signals=False)
+    metrics = app.metrics
+    assert isinstance(metrics, SampledMetrics)
+    task = asyncio.ensure_future(app.run())
+    client: HealthzClient | None = None
+    try:
+        async with asyncio.timeout(START_TIMEOUT_S):
+            while app.heartbeat.stale(cfg.health.heartbeat_budget_s, ("capture", "decide")):
+                if task.done():
+                    raise RuntimeError(f"the service ended during start-up: {task.result()}")
+                await asyncio.sleep(0.05)
+        client = HealthzClient(cfg.health.host, app.health.port)
+        client.start()
+        await asyncio.sleep(WARMUP_S)
+        client.measuring.set()
+        start = _counters(app, metrics, sources[0], client)
+        await asyncio.sleep(seconds)
+        end = _counters(app, metrics, sources[0], client)
+        client.measuring.clear()
+        rss_mb = _peak_rss_mb()
+    finally:
+        if client is not None:
+            client.stop.set()
+            await asyncio.to_thread(client.join, 10.0)
+        app.request_stop("benchmark over")
+        code = await task
+    wall = end.wall_s - start.wall_s
+    cpu = end.cpu_s - start.cpu_s
+    camera_cpu = end.camera_cpu_s - start.camera_cpu_s
+    client_cpu = end.client_cpu_s - start.client_cpu_s
+    dropped = {k: end.dropped[k] - start.dropped[k] for k in end.dropped}
+    latency = _percentiles_ms(metrics.decision_s[start.n_latency : end.n_latency])
+    camera_rss_mb = sources[0].rss_mb or 0.0
+    healthz = _percentiles_ms(client.samples_s)
+    result: dict[str, Any] = {
+        "phase": name,
+        "camera": sources[0].describe(),
+        "seconds": round(wall, 2),
+        "latency_ms": latency,
+        "camera_delay_ms": _percentiles_ms(sources[0].delays_s[start.n_delay : end.n_delay]),
+        "cpu_percent": round(100.0 * cpu / wall, 1),
+        "camera_cpu_percent": round(100.0 * camera_cpu / wall, 1),
+        "service_cpu_percent": round(100.0 * (cpu - camera_cpu - client_cpu) / wall, 1),
+        "client_cpu_percent": round(100.0 * client_cpu / wall, 1),
+        "rss_mb": round(rss_mb, 1),
+        "camera_rss_mb": round(camera_rss_mb, 1),
+        "service_rss_mb": round(rss_mb - camera_rss_mb, 1),
+        "frames_in": end.captured - start.captured,
+        "frames_processed": end.decided - start.decided,
+        "fps_in": round((end.captured - start.captured) / wall, 1),
+        "fps_processed": round((end.decided - start.decided) / wall, 1),
+        "dropped": sum(dropped.values()),
+        "dropped_by_channel": dropped,
+        "healthz_ms": healthz,
+        "healthz_ms_p99": healthz["p99"],
+        "healthz_failures": client.failures,
+        "stage_ms": {
+            stage: _percentiles_ms(samples[start.n_stage.get(stage, 0) : end.n_stage.get(stage, 0)])
+            for stage, samples in metrics.stage_s.items()
+        },
+        "exit_code": code,
+    }
+    p99 = latency["p99"]
+    result["meets"] = {
+        "latency_p99_ms": p99 is not None and p99 <= TARGETS["latency_p99_ms"],
+        "cpu_percent": result["cpu_percent"] <= TARGETS["cpu_percent"],
+        "rss_mb": result["rss_mb"] <= TARGETS["rss_mb"],
+    }
+    return result
+
+
+def bench_config(width: int, height: int, fps: float) -> Config:
+    return config_from_mapping(
+        {
+            "camera": {"source": "synthetic", "width": width, "height": height, "fps": fps},
+            "vehicle": {"url": "none"},
+            "health": {"port": 0},
+            "logging": {"level": "warning"},
+        },
+        source="bench_service",
+    )
+
+
+def _run_child(phase: str, args: argparse.Namespace) -> dict[str, Any]:
+    """One phase in a fresh interpreter: its CPU time and peak RSS are its own."""
+    argv = [
+        sys.executable,
+        "-m",
+        "tools.bench_service",
+        "--phase",
+        phase,
+        "--seconds",
+        str(args.seconds),
+        "--width",
+        str(args.width),
+        "--height",
+        str(args.height),
+        "--fps",
+        str(args.fps),
+    ]
+    if args.cv_threads is not None:
+        argv += ["--cv-threads", str(args.cv_threads)]
+    done = subprocess.run(argv, capture_output=True, text=True, check=False, timeout=600)
+    if done.returncode != 0:
+        raise RuntimeError(f"bench_service phase {phase} failed:\n{done.stderr}")
+    result: dict[str, Any] = json.loads(done.stdout)
+    return result
+
+
+def bench(args: argparse.Namespace) -> dict[str, Any]:
+    load = [round(x, 2) for x in os.getloadavg()]
+    phases = {phase: _run_child(phase, args) for phase in PHASES}
+    paced, max_rate = phases["paced"], phases["max_rate"]
+    top = {k: v for k, v in paced.items() if k not in ("phase", "healthz_ms", "healthz_ms_p99")}
+    return {
+        **top,
+        "healthz_ms_p99": max_rate["healthz_ms_p99"],
+        "config": {
+            "width": args.width,
+            "height": args.height,
+            "fps": args.fps,
+            "seconds_per_phase": args.seconds,
+            "cv_threads": args.cv_threads,
+            "cpu_count": os.cpu_count(),
+            "load_avg_start": load,
+        },
+        "targets": TARGETS,
+        "phases": phases,
+    }
+
+
+def _report(result: dict[str, Any]) -> str:
+    c = result["config"]
+    lines = [
+        f"sidestep service benchmark: {c['width']}x{c['height']} @ {c['fps']:g} fps, vehicle "
+        f"none, {c['seconds_per_phase']:g} s per phase, OpenCV threads "
+        f"{c['cv_threads'] if c['cv_threads'] is not None else 'default'}, "
+        f"{c['cpu_count']} cores, load average at start {c['load_avg_start']}",
+    ]
+    for phase in result["phases"].values():
+        lat, hz, delay = phase["latency_ms"], phase["healthz_ms"], phase["camera_delay_ms"]
+        lines += [
+            f"[{phase['phase']}] camera: {phase['camera']}",
+            f"  capture-to-decision ms: p50 {lat['p50']}  p99 {lat['p99']}  max {lat['max']}"
+            f"  (n={lat['n']}; target p99 <= {TARGETS['latency_p99_ms']:g}); the camera's own "
+            f"delay before that (render): p50 {delay['p50']}",
+            f"  CPU % of one core: {phase['cpu_percent']} = camera {phase['camera_cpu_percent']}"
+            f" + service {phase['service_cpu_percent']} + http client "
+            f"{phase['client_cpu_percent']}  (target <= {TARGETS['cpu_percent']:g})",
+            f"  peak RSS MB: {phase['rss_mb']} = camera {phase['camera_rss_mb']} + the rest "
+            f"{phase['service_rss_mb']}  (target <= {TARGETS['rss_mb']:g})",
+            f"  frames: in {phase['frames_in']} ({phase['fps_in']} fps), processed "
+            f"{phase['frames_processed']} ({phase['fps_processed']} fps), dropped "
+            f"{phase['dropped']} {phase['dropped_by_channel']}",
+            "  stage ms: "
+            + ", ".join(f"{s} p50 {v['p50']} p99 {v['p99']}" for s, v in phase["stage_ms"].items()),
+            f"  /healthz ms: p50 {hz['p50']}  p99 {hz['p99']}  max {hz['max']}  (n={hz['n']}, "
+            f"failures {phase['healthz_failures']})",
+        ]
+    return "\n".join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m tools.bench_service", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per phase")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument(
+        "--cv-threads",
+        type=int,
+        default=None,
+        help="cv2.setNumThreads for the run (default: OpenCV's own choice, as the service runs)",
+    )
+    p.add_argument("--phase", choices=PHASES, help=argparse.SUPPRESS)  # internal: one child
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.seconds <= 0:
+        print("bench_service: --seconds must be > 0", file=sys.stderr)
+        return 2
+    if args.phase is not None:
+        if args.cv_threads is not None:
+            cv2.setNumThreads(args.cv_threads)
+        configure_logging(LoggingConfig(level="warning"), stream=sys.stderr)
+        cfg = bench_config(args.width, args.height, args.fps)
+        print(json.dumps(asyncio.run(run_phase(args.phase, cfg, args.seconds))))
+        return 0
+    result = bench(args)
+    print(json.dumps(result, indent=1) if args.json else _report(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
