@@ -172,8 +172,11 @@ class _Level:
         self.rows, self.cols = grid_shape(h, w, n)
         self.hp, self.wp = self.rows * n, self.cols * n
         self.margin = margin
-        self.cur = _f32(
-            cv2.copyMakeBorder(cur, 0, self.hp - h, 0, self.wp - w, cv2.BORDER_REPLICATE)
+        # Only read from here on, so an image of whole blocks needs no copy.
+        self.cur = (
+            cur
+            if (h, w) == (self.hp, self.wp)
+            else _f32(cv2.copyMakeBorder(cur, 0, self.hp - h, 0, self.wp - w, cv2.BORDER_REPLICATE))
         )
         self.prev = prev
         self.shape = (h, w)
@@ -282,7 +285,8 @@ class _Level:
 
     def warp(self, field: F32, interpolation: int = cv2.INTER_NEAREST) -> F32:
         """The previous image fetched at each block's vector (integer or, linearly, sub-pixel)."""
-        source = cv2.subtract(_grid(self.hp, self.wp), _per_pixel(field.astype(np.float32), self.n))
+        source = _per_pixel(field.astype(np.float32), self.n)
+        cv2.subtract(_grid(self.hp, self.wp), source, dst=source)
         return np.asarray(
             cv2.remap(self.prev, source, None, interpolation, borderMode=cv2.BORDER_REPLICATE),
             np.float32,
@@ -565,6 +569,8 @@ class _Tensor:
     sxx: F32
     sxy: F32
     syy: F32
+    gxc: F32  # mean of gx * cur
+    gyc: F32
 
     @property
     def lambda_min(self) -> F32:
@@ -586,13 +592,14 @@ def _gradients(image: F32) -> tuple[F32, F32]:
 
 
 def _tensor(lv: _Level, gx: F32, gy: F32) -> _Tensor:
+    """The structure tensor, and the means of gradient x current image that the Lucas-Kanade
+    steps subtract their fetch's from (one pass fewer per step than the difference image)."""
     hp = lv.hp
-    buf = np.empty((3 * hp, lv.wp), np.float32)
-    cv2.multiply(gx, gx, dst=buf[:hp])
-    cv2.multiply(gx, gy, dst=buf[hp : 2 * hp])
-    cv2.multiply(gy, gy, dst=buf[2 * hp :])
-    sxx, sxy, syy = lv.block_mean(buf)
-    return _Tensor(sxx, sxy, syy)
+    buf = np.empty((5 * hp, lv.wp), np.float32)
+    for k, (a, b) in enumerate(((gx, gx), (gx, gy), (gy, gy), (gx, lv.cur), (gy, lv.cur))):
+        cv2.multiply(a, b, dst=buf[k * hp : (k + 1) * hp])
+    sxx, sxy, syy, gxc, gyc = lv.block_mean(buf)
+    return _Tensor(sxx, sxy, syy, gxc, gyc)
 
 
 def _lk_step(
@@ -604,11 +611,12 @@ def _lk_step(
     ``ridge`` (grey^2/px^2) is added to the tensor's diagonal: along an edge, or on a flat
     block, the step stays put instead of amplifying noise.
     """
-    dt = cv2.subtract(lv.cur, warped)
     buf = np.empty((2 * lv.hp, lv.wp), np.float32)
-    cv2.multiply(gx, dt, dst=buf[: lv.hp])
-    cv2.multiply(gy, dt, dst=buf[lv.hp :])
-    bx, by = lv.block_mean(buf)
+    cv2.multiply(gx, warped, dst=buf[: lv.hp])
+    cv2.multiply(gy, warped, dst=buf[lv.hp :])
+    gxw, gyw = lv.block_mean(buf)
+    bx = t.gxc - gxw  # mean of gx * (cur - warped)
+    by = t.gyc - gyw
     a = t.sxx + ridge
     c = t.syy + ridge
     det = a * c - t.sxy * t.sxy
