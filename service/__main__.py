@@ -23,7 +23,10 @@ EX_CONFIG = 78  # sysexits EX_CONFIG: systemd and operators recognise it
 # that `sidestep check-config` does not pay for OpenCV or MAVSDK.
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("service.app", "the service: camera, perception, decisions, vehicle"),
-    "detect": ("service.detect_cli", "offline detection on a video, image folder or synthetic:SEED"),
+    "detect": (
+        "service.detect_cli",
+        "offline detection on a video, image folder or synthetic:SEED",
+    ),
     "demo": ("service.demo", "one closed-loop encounter: simulated vehicle, synthetic camera"),
     "sim-vehicle": ("service.sim.vehicle", "the simulated PX4 vehicle on MAVLink/UDP loopback"),
     "check-config": ("service.check_config", "validate a configuration file"),
@@ -34,7 +37,7 @@ def _parser(modules: dict[str, object]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sidestep", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"sidestep {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (module_name, help_text) in COMMANDS.items():
+    for name, (_module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         module = modules.get(name)
         if module is not None:

@@ -311,9 +311,7 @@ def config_from_mapping(data: Mapping[str, Any], source: str = "<config>") -> Co
         raise ConfigError(source, problems) from None
 
 
-def load_config(
-    path: str | Path | None, environ: Mapping[str, str] | None = None
-) -> Config:
+def load_config(path: str | Path | None, environ: Mapping[str, str] | None = None) -> Config:
     """Load ``path`` (None: the built-in defaults), apply environment overrides, validate."""
     data: dict[str, Any] = {}
     source = "<defaults>"

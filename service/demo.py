@@ -13,11 +13,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import sys
 from pathlib import Path
 from typing import TextIO
 
+from service.cli_args import speedup, whole_number
 from service.config import Config, LoggingConfig, load_config
 from service.logs import configure_logging
 from service.sim.encounter import (
@@ -34,30 +34,7 @@ from service.sim.encounter import (
 DEFAULT_SEED = 1
 DEFAULT_INDEX = 4
 DEFAULT_GEOMETRY = "descending"
-_MAX_SPEEDUP = 4.0  # MAVSDK's setpoints run on the wall clock; beyond this they get sparse
 _TIMEOUT_S = 150.0
-
-
-def _speedup(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and 0.0 < value <= _MAX_SPEEDUP):
-        raise argparse.ArgumentTypeError(
-            f"must be above 0 and at most {_MAX_SPEEDUP:g}, got {text!r}"
-        )
-    return value
-
-
-def _index(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--index",
-        type=_index,
+        type=whole_number(0),
         default=DEFAULT_INDEX,
         help=f"encounter index within the seed (default {DEFAULT_INDEX})",
     )
@@ -81,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--speedup",
-        type=_speedup,
+        type=speedup,
         default=1.0,
         metavar="X",
         help="simulated vehicle speed-up (default 1: the service's timing as in flight)",

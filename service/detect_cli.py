@@ -24,7 +24,9 @@ from service.vision.pipeline import Pipeline
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("input", help="video file, folder of images (sorted by name), or synthetic:SEED")
+    parser.add_argument(
+        "input", help="video file, folder of images (sorted by name), or synthetic:SEED"
+    )
     parser.add_argument("--out", required=True, type=Path, help="output JSON lines file")
     parser.add_argument("--config", type=Path, default=None, help="config.toml (default: built-in)")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder")
@@ -73,8 +75,11 @@ def main(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(args.out.name + ".part")
     bar = tqdm(
-        total=source.total, unit="frame", desc=Path(source.name).name,
-        disable=not sys.stderr.isatty(), file=sys.stderr,
+        total=source.total,
+        unit="frame",
+        desc=Path(source.name).name,
+        disable=not sys.stderr.isatty(),
+        file=sys.stderr,
     )
     frames = 0
     with tmp.open("w", encoding="utf-8") as out:

@@ -8,7 +8,7 @@
     ├── VehicleError              the autopilot link or a command failed
     │   ├── VehicleTimeout        an await on the autopilot ran out of time
     │   └── CommandRejected       the autopilot refused, or telemetry never confirmed, a command
-    └── StageFault                a pipeline stage died; the service exits non-zero (systemd restarts)
+    └── StageFault                a pipeline stage died; exit non-zero (systemd restarts it)
 
 User mistakes (InputError, ConfigError) are reported by the CLI as one clear line and a non-zero
 exit, without a traceback; everything else is a bug or a fault and propagates.

@@ -63,7 +63,10 @@ def test_moving_square_is_reported_inside_the_frame(video: Path, tmp_path: Path)
     assert confirmed, "the moving square was never confirmed"
     for o in objects:
         x, y, w, h = o["bbox"]
-        assert 0 <= x and 0 <= y and x + w <= 160 and y + h <= 120
+        assert x >= 0
+        assert y >= 0
+        assert x + w <= 160
+        assert y + h <= 120
         assert set(o) == {"bbox", "center", "velocity", "track_id", "confirmed"}
     # It moves right at 4 px/frame over a static background.
     assert np.median([o["velocity"][0] for o in confirmed]) == pytest.approx(4.0, abs=1.0)
@@ -123,9 +126,19 @@ def test_bad_block_size_in_config_exits_78(
 def test_cli_user_error_has_no_traceback(tmp_path: Path) -> None:
     """Run as a process, a user's mistake prints one message and no traceback."""
     proc = subprocess.run(
-        [sys.executable, "-m", "service", "detect", str(tmp_path / "x.mp4"), "--out",
-         str(tmp_path / "o.jsonl")],
-        capture_output=True, text=True, timeout=60, check=False,
+        [
+            sys.executable,
+            "-m",
+            "service",
+            "detect",
+            str(tmp_path / "x.mp4"),
+            "--out",
+            str(tmp_path / "o.jsonl"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
     )
     assert proc.returncode == EX_NOINPUT
     assert "Traceback" not in proc.stderr

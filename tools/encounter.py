@@ -26,6 +26,7 @@ from typing import Any, TextIO
 
 from tqdm import tqdm
 
+from service.cli_args import speedup, whole_number
 from service.config import Config, LoggingConfig, load_config
 from service.errors import ConfigError
 from service.logs import configure_logging
@@ -42,40 +43,6 @@ from service.sim.encounter import (
 #: frame rate, TTC thresholds, clear/avoid timers, MAVSDK's 20 Hz setpoints), so any speed-up
 #: rescales all of those in simulated time; 1 keeps the closed loop as it would fly.
 DEFAULT_SPEEDUP = 1.0
-_MAX_SPEEDUP = 4.0  # above this MAVSDK's wall-clock setpoints get sparse in simulated time
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
-
-
-def _speedup(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and 0.0 < value <= _MAX_SPEEDUP):
-        raise argparse.ArgumentTypeError(
-            f"must be above 0 and at most {_MAX_SPEEDUP:g} (MAVSDK's setpoints run on the wall "
-            f"clock), got {text!r}"
-        )
-    return value
 
 
 def _positive_seconds(text: str) -> float:
@@ -98,10 +65,10 @@ def _vehicle_url(text: str) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--n", type=_positive_int, default=10, help="encounters (default 10)")
+    parser.add_argument("--n", type=whole_number(1), default=10, help="encounters (default 10)")
     parser.add_argument("--seed", type=int, default=1, help="encounter set (default 1)")
     parser.add_argument(
-        "--start", type=_non_negative_int, default=0, metavar="K", help="first encounter index"
+        "--start", type=whole_number(0), default=0, metavar="K", help="first encounter index"
     )
     parser.add_argument(
         "--geometry",
@@ -128,7 +95,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--speedup",
-        type=_speedup,
+        type=speedup,
         default=DEFAULT_SPEEDUP,
         metavar="X",
         help=f"simulated vehicle speed-up (default {DEFAULT_SPEEDUP:g}: faithful timing)",

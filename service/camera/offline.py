@@ -46,7 +46,8 @@ def open_input(spec: str, *, fps: float = 30.0, n_frames: int = 120) -> OfflineI
 
 
 def _synthetic(seed: int, n_frames: int) -> OfflineInput:
-    from service.sim.suite import render_sequence, synthetic_spec  # the renderer is heavy
+    # Imported here: the renderer builds large textures, which video and folder inputs skip.
+    from service.sim.suite import render_sequence, synthetic_spec  # noqa: PLC0415
 
     spec = synthetic_spec(seed, n_frames=n_frames)
 
@@ -69,7 +70,7 @@ def _folder(path: Path, fps: float) -> OfflineInput:
             image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
             if image is None:
                 raise SourceError(f"{file}: not a readable image")
-            yield i, i / fps, image
+            yield i, i / fps, np.asarray(image, dtype=np.uint8)
 
     return OfflineInput(str(path), len(files), fps, frames())
 
@@ -79,8 +80,8 @@ def _video(path: Path) -> OfflineInput:
     if not cap.isOpened():
         cap.release()
         raise SourceError(f"{path}: cannot be opened as a video")
-    ok, first = cap.read()
-    if not ok or first is None:
+    ok, read = cap.read()
+    if not ok or read is None:
         cap.release()
         raise SourceError(f"{path}: the video has no readable frames (empty or corrupt)")
     fps = cap.get(cv2.CAP_PROP_FPS)
@@ -89,14 +90,13 @@ def _video(path: Path) -> OfflineInput:
 
     def frames() -> Iterator[tuple[int, float, NDArray[np.uint8]]]:
         try:
-            image: NDArray[np.uint8] | None = first
+            image: NDArray[np.uint8] | None = np.asarray(read, dtype=np.uint8)
             i = 0
             while image is not None:
                 yield i, i / fps, image
                 i += 1
-                ok, image = cap.read()
-                if not ok:
-                    image = None
+                ok, nxt = cap.read()
+                image = np.asarray(nxt, dtype=np.uint8) if ok and nxt is not None else None
         finally:
             cap.release()
 

@@ -22,21 +22,23 @@ def to_gray(image: NDArray[np.generic], name: str = "frame") -> NDArray[np.uint8
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[:, :, 0]
     if image.ndim not in (2, 3):
-        raise FrameError(f"{name}: expected a 2-D grey or 3-D colour image, got shape {image.shape}")
-    if image.ndim == 3 and image.shape[2] not in (3, 4):
         raise FrameError(
-            f"{name}: expected 1, 3 (BGR) or 4 (BGRA) channels, got {image.shape[2]}"
+            f"{name}: expected a 2-D grey or 3-D colour image, got shape {image.shape}"
         )
+    if image.ndim == 3 and image.shape[2] not in (3, 4):
+        raise FrameError(f"{name}: expected 1, 3 (BGR) or 4 (BGRA) channels, got {image.shape[2]}")
     if image.shape[0] < 16 or image.shape[1] < 16:
         raise FrameError(f"{name}: frame of {image.shape[1]}x{image.shape[0]} is too small")
+    img8: NDArray[np.uint8]
     if image.dtype == np.uint8:
-        img8 = image
+        img8 = np.asarray(image, dtype=np.uint8)
     elif image.dtype == np.uint16:
-        img8 = (image >> 8).astype(np.uint8)
+        img8 = (np.asarray(image, dtype=np.uint16) >> 8).astype(np.uint8)
     elif image.dtype in _FLOAT_DTYPES:
-        if not np.isfinite(image).all():
+        as_float = np.asarray(image, dtype=np.float64)
+        if not np.isfinite(as_float).all():
             raise FrameError(f"{name}: float frame contains NaN or infinity")
-        img8 = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        img8 = np.clip(as_float * 255.0 + 0.5, 0, 255).astype(np.uint8)
     else:
         raise FrameError(
             f"{name}: unsupported dtype {image.dtype} (expected uint8, uint16 or float in [0, 1])"
