@@ -59,7 +59,7 @@ Geometry = Literal[
 #: A descending intruder levels off this high above the ground.
 INTRUDER_FLOOR_M: Final = 3.0
 #: The nominal miss distance is drawn uniformly up to this fraction of the safety radius.
-MAX_MISS_FRACTION: Final = 0.3
+MAX_MISS_FRACTION: Final = 0.2
 #: The leg's first this-many metres are for reaching cruise speed; the intruder appears after.
 _ACCEL_MARGIN_M: Final = 20.0
 #: The closest approach lies at least this far before the end of the leg (the vehicle slows

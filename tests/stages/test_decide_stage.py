@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-from collections.abc import MutableMapping
+from collections.abc import Coroutine, MutableMapping
 from typing import Any
 
 from stagekit import TIMEOUT_S, Deps
@@ -50,6 +50,30 @@ def flying(t: float) -> Telemetry:
     return dataclasses.replace(default_telemetry(t), velocity_ned_m_s=(5.0, 0.0, 0.0))
 
 
+def _decide(
+    deps: Deps,
+    clock: Clock,
+    tracks: LatestChannel[Tracks],
+    telemetry: LatestChannel[Telemetry],
+    commands: CommandChannel[Command],
+) -> Coroutine[Any, Any, None]:
+    """The decide stage with default threat and decision settings and a camera that is ok."""
+    return decide.run(
+        tracks,
+        telemetry,
+        commands,
+        threat_cfg=ThreatConfig(),
+        decision_cfg=DecisionConfig(),
+        camera=CAMERA,
+        camera_ok=lambda now: True,
+        heartbeat=deps.heartbeat,
+        status=deps.status,
+        metrics=deps.metrics,
+        recorder=deps.recorder,
+        clock=clock,
+    )
+
+
 async def test_a_looming_threat_sends_avoid_commands_and_logs_transitions(
     deps: Deps, logs: list[MutableMapping[str, Any]]
 ) -> None:
@@ -59,22 +83,7 @@ async def test_a_looming_threat_sends_avoid_commands_and_logs_transitions(
     telemetry: LatestChannel[Telemetry] = LatestChannel("telemetry")
     commands: CommandChannel[Command] = CommandChannel("commands")
     async with asyncio.timeout(TIMEOUT_S), asyncio.TaskGroup() as tg:
-        tg.create_task(
-            decide.run(
-                tracks,
-                telemetry,
-                commands,
-                threat_cfg=ThreatConfig(),
-                decision_cfg=DecisionConfig(),
-                camera=CAMERA,
-                camera_ok=lambda now: True,
-                heartbeat=deps.heartbeat,
-                status=deps.status,
-                metrics=deps.metrics,
-                recorder=deps.recorder,
-                clock=clock,
-            )
-        )
+        tg.create_task(_decide(deps, clock, tracks, telemetry, commands))
         for i in range(8):
             clock.t += 1.0 / FPS
             telemetry.put(flying(clock.t))
@@ -106,22 +115,7 @@ async def test_without_telemetry_nothing_is_commanded(deps: Deps) -> None:
     telemetry: LatestChannel[Telemetry] = LatestChannel("telemetry")
     commands: CommandChannel[Command] = CommandChannel("commands")
     async with asyncio.timeout(TIMEOUT_S), asyncio.TaskGroup() as tg:
-        tg.create_task(
-            decide.run(
-                tracks,
-                telemetry,
-                commands,
-                threat_cfg=ThreatConfig(),
-                decision_cfg=DecisionConfig(),
-                camera=CAMERA,
-                camera_ok=lambda now: True,
-                heartbeat=deps.heartbeat,
-                status=deps.status,
-                metrics=deps.metrics,
-                recorder=deps.recorder,
-                clock=clock,
-            )
-        )
+        tg.create_task(_decide(deps, clock, tracks, telemetry, commands))
         for i in range(6):
             clock.t += 1.0 / FPS
             tracks.put(looming(i, clock.t))
