@@ -94,6 +94,11 @@ class DetectConfig(_Section):
     border_blocks: int = Field(2, ge=0)  # rings of blocks along the edge that border_ratio covers
     change_ratio: float = Field(3.0, ge=0.0)  # compensated difference vs the local one (0: off)
     max_area_fraction: float = Field(0.25, gt=0.0, le=1.0)  # larger blobs are a bad ego fit
+    # Centre, box and size from the object's own pixels where it stands out from a plain
+    # background (see service/vision/extent.py); off: from its blocks.
+    extent: bool = True
+    extent_k_spread: float = Field(4.0, gt=0.0)  # object pixels: this many background spreads off
+    extent_min_contrast: float = Field(10.0, ge=0.0)  # ... and at least this many grey levels
 
 
 class TrackConfig(_Section):
@@ -200,7 +205,7 @@ class ThreatConfig(_Section):
     stop_ttc_s: float = Field(2.5, gt=0.0)
     confirm_frames: int = Field(3, ge=1)
     min_path_speed_m_s: float = Field(0.5, ge=0.0)  # slower: hovering, the path is the heading
-    los_rate_alpha: float = Field(0.5, gt=0.0, le=1.0)  # smoothing of the line-of-sight rate
+    los_window_s: float = Field(0.5, gt=0.0, le=5.0)  # the line-of-sight rate is fitted over this
 
 
 class DecisionConfig(_Section):

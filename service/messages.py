@@ -77,6 +77,9 @@ class Detection:
     direction_deg: float  # atan2(vy, vx), image axes (x right, y down)
     area_blocks: int
     score: float  # mean residual speed over threshold (>= 1 for kept blocks)
+    # The object's size in input pixels (square root of its area): from its own pixels where
+    # they stand out from the background around it, else from its blocks; 0 before that is known.
+    size_px: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -101,7 +101,8 @@ class _Flight:
             level=level,
             track_id=1 if threat else None,
             reasons=("trk 1 on path",) if threat else (),
-            time_to_contact_s=4.0 if threat else None,
+            # contact within one step: the clear path after it may end a sidestep at once
+            time_to_contact_s=0.5 * _DT_S if threat else None,
             escape_body=(0.0, 1.0, 0.0) if threat else None,
         )
         injected = frozenset() if event is None or event in _NATURAL else frozenset({event})

@@ -99,6 +99,10 @@ class MachineState:
     threat_track_id: int | None = None
     escape_body: Vec3 | None = None  # latched when entering AVOID, so the sidestep never flips
     clear_since_s: float | None = None
+    # When the latest AVOID/STOP-level threat is predicted to reach us (capture + time to
+    # contact): a sidestep runs and a hold stays at least until then, seen or not (a close
+    # object leaves the view before it has passed).
+    pass_by_s: float | None = None
     resume_requested_s: float | None = None
     resume_attempts: int = 0
     # Mode requests and the telemetry lag.
@@ -228,6 +232,7 @@ def detect(
         state.state is State.HOLD
         and threat is Event.PATH_CLEAR
         and _elapsed(state.clear_since_s, now) >= cfg.clear_s
+        and _passed(state, now)
     ):
         found.add(Event.CLEAR_CONFIRMED)
     if (
@@ -266,7 +271,16 @@ def _observe(state: MachineState, inputs: Inputs) -> MachineState:
     t_s = a.t_capture if state.perception_t_s is None else max(state.perception_t_s, a.t_capture)
     since = state.ego_invalid_since_s
     ego_since = None if a.ego_valid else (a.t_capture if since is None else since)
-    return replace(state, perception_t_s=t_s, ego_invalid_since_s=ego_since)
+    pass_by = state.pass_by_s
+    if a.level >= ThreatLevel.AVOID and a.time_to_contact_s is not None:
+        contact = a.t_capture + a.time_to_contact_s
+        pass_by = contact if pass_by is None else max(pass_by, contact)
+    return replace(state, perception_t_s=t_s, ego_invalid_since_s=ego_since, pass_by_s=pass_by)
+
+
+def _passed(state: MachineState, now: float) -> bool:
+    """The latest confirmed threat's predicted time of contact is behind us (or there is none)."""
+    return state.pass_by_s is None or now >= state.pass_by_s
 
 
 def _fresh(telemetry: Telemetry | None, now: float, cfg: DecisionConfig) -> Telemetry | None:
@@ -551,9 +565,10 @@ def _avoid_clear(ctx: _Ctx) -> tuple[MachineState, Commands]:
     """Path clear: stop the sidestep, hover out clear_s; no verdict (invalid frame): carry on."""
     if Event.PATH_CLEAR not in ctx.events:
         return _avoid_continue(ctx)
-    if _elapsed(ctx.s.since_s, ctx.now) < ctx.cfg.min_avoid_s:
+    if _elapsed(ctx.s.since_s, ctx.now) < ctx.cfg.min_avoid_s or not _passed(ctx.s, ctx.now):
         # A sidestep must gain distance before it may end: right after it starts, a "clear"
-        # path is usually the track lost as the view swings, not the intruder gone.
+        # path is usually the track lost as the view swings, and until the threat's predicted
+        # contact time it may be out of view beside us, not gone.
         return _avoid_continue(ctx)
     return _enter_hold(ctx, f"path clear, wait {ctx.cfg.clear_s:.0f}s")
 

@@ -22,7 +22,6 @@ from service.decision.geometry import (
     CameraModel,
     Pixel,
     Vec3,
-    add,
     angle_between_deg,
     body_to_ned,
     cross,
@@ -105,8 +104,9 @@ class TrackMemory:
     frame_id: int
     t_s: float
     bearing_ned: Vec3  # unit
-    los_rate_ned: Vec3  # smoothed d(bearing)/dt, rad/s (its norm is the LOS rate)
+    los_rate_ned: Vec3  # d(bearing)/dt fitted over los_window_s, rad/s (its norm: the LOS rate)
     streak: int
+    samples: tuple[tuple[float, Vec3], ...] = ()  # (t, bearing) inside los_window_s, oldest first
 
 
 @dataclass(frozen=True, slots=True)
@@ -279,30 +279,56 @@ def _assess_track(
     mem = TrackMemory(
         track_id=track.track_id,
         frame_id=tracks.frame_id,
-        t_s=tracks.t_capture,
+        t_s=_now_s(prev, tracks),
         bearing_ned=bearing_ned,
         los_rate_ned=los_rate_ned,
         streak=streak,
+        samples=_samples(prev, view, bearing_ned),
     )
     return threat, mem
 
 
 def _los_rate_ned(track: Track, prev: TrackMemory | None, view: _View, bearing_ned: Vec3) -> Vec3:
-    """Smoothed world-frame bearing rate (rad/s) from the previous assessment of the track.
+    """World-frame bearing rate (rad/s): the least-squares slope of the bearing over the last
+    ``los_window_s`` (a centre jitters by a pixel or two from frame to frame: a difference of two
+    frames turns that into tens of degrees per second).
 
     The first sight has no previous bearing: the track's image velocity over one frame stands in
-    (it includes the vehicle's own rotation, which the later, world-frame differences do not).
+    (it includes the vehicle's own rotation, which the later, world-frame fits do not).
     """
-    dt_s = _dt_s(prev, view.tracks)
-    if prev is None or dt_s is None:
+    samples = _samples(prev, view, bearing_ned)
+    if len(samples) < 2:
         x, y = track.center_px
         vx, vy = track.velocity_px_per_frame
         before_body = view.camera.pixel_to_bearing(x - vx, y - vy)
         before_ned = body_to_ned(before_body, view.attitude_deg)
         return scale(sub(bearing_ned, before_ned), view.tracks.fps)
-    measured = scale(sub(bearing_ned, prev.bearing_ned), 1.0 / dt_s)
-    a = view.cfg.los_rate_alpha
-    return add(scale(measured, a), scale(prev.los_rate_ned, 1.0 - a))
+    n = len(samples)
+    mean_t = sum(t for t, _ in samples) / n
+    den = sum((t - mean_t) ** 2 for t, _ in samples)
+    if den <= 0.0:
+        return prev.los_rate_ned if prev is not None else (0.0, 0.0, 0.0)
+    slope = [sum((t - mean_t) * b[axis] for t, b in samples) / den for axis in range(3)]
+    return (slope[0], slope[1], slope[2])
+
+
+def _samples(
+    prev: TrackMemory | None, view: _View, bearing_ned: Vec3
+) -> tuple[tuple[float, Vec3], ...]:
+    """The track's recent bearings with this frame's, oldest first, inside ``los_window_s``."""
+    now = _now_s(prev, view.tracks)
+    older = prev.samples if prev is not None else ()
+    return tuple(
+        (t, b) for t, b in (*older, (now, bearing_ned)) if now - t <= view.cfg.los_window_s
+    )
+
+
+def _now_s(prev: TrackMemory | None, tracks: Tracks) -> float:
+    """This frame's time on the track's clock: the capture time, else counted from frame ids."""
+    dt_s = _dt_s(prev, tracks)
+    if prev is None or dt_s is None:
+        return tracks.t_capture
+    return prev.t_s + dt_s
 
 
 def _dt_s(prev: TrackMemory | None, tracks: Tracks) -> float | None:

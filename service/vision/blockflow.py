@@ -619,7 +619,8 @@ def _lk_step(
     by = t.gyc - gyw
     a = t.sxx + ridge
     c = t.syy + ridge
-    det = a * c - t.sxy * t.sxy
+    # Positive for any ridge > 0; in float32 an edge's rank-1 tensor can round it to zero.
+    det = np.maximum(a * c - t.sxy * t.sxy, np.float32(1e-12))
     # cur - warped = -grad . delta  =>  delta = -A^-1 b
     du = -(c * bx - t.sxy * by) / det
     dv = -(a * by - t.sxy * bx) / det

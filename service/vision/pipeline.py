@@ -15,7 +15,7 @@ Both travel with the flow field as a ``CompensatedFlow``; a plain ``FlowField`` 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import cv2
 import numpy as np
@@ -27,6 +27,7 @@ from service.messages import Detections, EgoMotion, FlowField, Tracks
 from service.vision.blockflow import BlockFlow, block_centers, block_flow
 from service.vision.detect import DetectorState, Focus, Residual, change_per_block, detect
 from service.vision.egomotion import fit_egomotion, no_motion, predict
+from service.vision.extent import block_size_px, refine_extent
 from service.vision.frames import to_gray
 from service.vision.prefilter import prefilter
 from service.vision.track import TrackerState, predicted_centers, update
@@ -42,13 +43,14 @@ class CompensatedFlow(FlowField):
     ``change`` is |current - previous warped by ``ego.matrix``| on the working image (grey
     levels, ``change_scale`` input pixels per pixel); None on the first frame. ``tensor`` is
     each block's structure tensor (the directions its texture fixes the flow in: an edge only
-    across itself).
+    across itself). ``gray`` is the input frame in grey levels, for the extent of detections.
     """
 
     ego: EgoMotion | None = None
     change: F32 | None = None
     change_scale: float = 1.0
     tensor: F32 | None = None  # (rows, cols, 3): per block mean of gx*gx, gx*gy, gy*gy
+    gray: NDArray[np.uint8] | None = None  # (H, W) input frame
 
 
 class _EgoFilter:
@@ -143,6 +145,7 @@ class FlowEstimator:
             change=change,
             change_scale=pre.scale,
             tensor=_structure_tensor(pre.image, bf.u.shape, bf.block_px),
+            gray=gray,
         )
 
 
@@ -289,6 +292,12 @@ class Perceiver:
         objects, threshold, self._det, residual = detect(
             flow, ego, self._cfg.detect, self._det, focus=focus, change=change, tensor=tensor
         )
+        gray = flow.gray if isinstance(flow, CompensatedFlow) else None
+        dc = self._cfg.detect
+        if dc.extent and gray is not None:
+            objects = tuple(refine_extent(o, gray, flow.block_px, dc) for o in objects)
+        else:
+            objects = tuple(replace(o, size_px=block_size_px(o)) for o in objects)
         dets = Detections(flow.frame_id, flow.t_capture, True, objects, threshold, ego, (h, w))
         self._trk, tracks = update(
             self._trk, objects, self._cfg.track, fps=self._fps, ego=ego.matrix

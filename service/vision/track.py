@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from service.config import TrackConfig
 from service.messages import Detection, Track
+from service.vision.extent import block_size_px
 
 F64 = NDArray[np.float64]
 _MIN_GROWTH_PER_FRAME = 0.002  # below this, size change is noise: no time to contact
@@ -70,7 +71,7 @@ class TrackerState:
 
 
 def _size(det: Detection) -> float:
-    return math.sqrt(max(det.bbox_px[2] * det.bbox_px[3], 1))
+    return det.size_px if det.size_px > 0.0 else block_size_px(det)
 
 
 def _mat(h: F64) -> Mat:

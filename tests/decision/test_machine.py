@@ -148,7 +148,9 @@ def reach(target: State, cfg: DecisionConfig = CFG, now: float = 100.0) -> Sim:
     if target is State.OPERATOR_HOLD:
         sim.tick(events={Event.RETRIGGER_LIMIT})
         return sim
-    sim.tick(ThreatLevel.AVOID)
+    # A threat whose predicted contact is within the next step: the path clear after it ends the
+    # sidestep at once (a later contact keeps it going: see the pass-by tests).
+    sim.tick(ThreatLevel.AVOID, ttc_s=0.05)
     if target is State.AVOID:
         return sim
     sim.tick()
@@ -873,3 +875,48 @@ def test_min_avoid_keeps_the_sidestep_going_through_an_early_clear() -> None:
         assert CommandKind.VELOCITY_BODY in _kinds(commands)
     sim.until(State.HOLD, limit=40)
     assert sim.now - started >= 1.0
+
+
+def test_sidestep_runs_until_the_threats_predicted_contact() -> None:
+    """A clear path before the threat's time to contact is the object out of view beside us, not
+    gone: the sidestep goes on until the contact time has passed, then hovers."""
+    sim = Sim()
+    sim.tick()
+    sim.tick(ThreatLevel.AVOID, ttc_s=1.5)
+    assert sim.state.state is State.AVOID
+    contact = sim.now + 1.5
+    while sim.now + 1 / 16 < contact:
+        commands = sim.tick()
+        assert sim.state.state is State.AVOID
+        assert CommandKind.VELOCITY_BODY in _kinds(commands)
+    sim.until(State.HOLD, limit=4)
+    assert sim.now >= contact
+
+
+def test_hold_waits_out_the_predicted_contact_before_resuming() -> None:
+    """A stop with a contact further off than clear_s hovers until that contact has passed and
+    the path has been clear for clear_s: a close object that left the view has not passed yet."""
+    sim = Sim()
+    sim.tick()
+    ttc_s = CFG.clear_s + 2.0
+    sim.tick(ThreatLevel.STOP, ttc_s=ttc_s)
+    assert sim.state.state is State.HOLD
+    contact = sim.now + ttc_s
+    sim.comply = False
+    sim.until(State.RESUME)
+    assert sim.now >= contact
+
+
+def test_later_sightings_move_the_predicted_contact_on() -> None:
+    """Each AVOID/STOP assessment moves the pass-by time to its own contact, never earlier."""
+    sim = Sim()
+    sim.tick()
+    sim.tick(ThreatLevel.AVOID, ttc_s=3.0)
+    first = sim.state.pass_by_s
+    assert first == pytest.approx(sim.now + 3.0)
+    sim.tick(ThreatLevel.AVOID, ttc_s=0.5)  # a noisy, nearer reading does not shorten it
+    assert sim.state.pass_by_s == first
+    sim.tick(ThreatLevel.AVOID, ttc_s=4.0)
+    assert sim.state.pass_by_s == pytest.approx(sim.now + 4.0)
+    sim.tick(ThreatLevel.CAUTION, ttc_s=9.0)  # below AVOID: no contact is predicted
+    assert sim.state.pass_by_s == pytest.approx(sim.now - 1 / 16 + 4.0)

@@ -280,3 +280,34 @@ def test_frame_size_is_taken_from_the_tracks() -> None:
     tracks = Tracks(0, 0.0, True, (t,), (240, 320), fps=FPS)
     a, _ = assess(tracks, _telemetry(), CAM, CFG, ThreatMemory())
     assert a.tracks[0].path_angle_deg == pytest.approx(0.0, abs=1e-6)
+
+
+def test_los_rate_is_fitted_through_centre_jitter() -> None:
+    """A world-fixed object whose centre jitters by a few pixels from frame to frame (a
+    block-quantised centre) has a line-of-sight rate near zero, not tens of degrees per second."""
+    memory = ThreatMemory()
+    rates = []
+    for k in range(30):
+        x = CX + (3.0 if k % 2 else -3.0)
+        a, memory = assess(
+            _tracks(_track(center=(x, CY)), frame_id=k), _telemetry(), CAM, CFG, memory
+        )
+        rates.append(a.tracks[0].los_rate_deg_s)
+    frame_to_frame = math.degrees(math.atan(6.0 / CAM.fx_px)) * FPS
+    assert frame_to_frame > 10.0
+    assert max(rates[int(CFG.los_window_s * FPS) :]) < 0.1 * frame_to_frame
+    assert a.tracks[0].collision_course
+
+
+def test_los_rate_follows_a_steady_sweep() -> None:
+    """A bearing that sweeps steadily gives its rate, whatever the window."""
+    memory = ThreatMemory()
+    rate_deg_s = 6.0
+    for k in range(30):
+        angle = math.radians(rate_deg_s * k / FPS)
+        x = CX + CAM.fx_px * math.tan(angle)
+        a, memory = assess(
+            _tracks(_track(center=(x, CY)), frame_id=k), _telemetry(), CAM, CFG, memory
+        )
+    assert a.tracks[0].los_rate_deg_s == pytest.approx(rate_deg_s, rel=0.05)
+    assert not a.tracks[0].collision_course

@@ -291,10 +291,6 @@ CLOSED_LOOP_SEED = 1
 CLOSED_LOOP_INDEX = 4
 
 
-# service/vision/blockflow.py divides inside np.where (both branches are evaluated), which warns
-# "divide by zero" now and then; under filterwarnings=error that warning would kill the flow
-# stage mid-flight. Reported to the vision owner; the result it computes is unaffected.
-@pytest.mark.filterwarnings("ignore:divide by zero encountered:RuntimeWarning")
 @pytest.mark.timeout(120)
 async def test_closed_loop_encounter_keeps_separation() -> None:
     """One short encounter, the service active against the simulated vehicle over MAVLink: the
@@ -311,13 +307,5 @@ async def test_closed_loop_encounter_keeps_separation() -> None:
     assert result.out_of_bounds == ()
     assert result.mission_completed, result.end_reason
     assert result.min_separation_m is not None
-    if result.min_separation_m < cfg.decision.safety_radius_m and not result.detection.get(
-        "intruder_threat"
-    ):
-        # Known today: the threat assessment's line-of-sight rate and growth, differenced from
-        # frame to frame, are too noisy to confirm some collision courses for confirm_frames
-        # in a row; see the encounter runner's report. Everything else above is enforced.
-        pytest.xfail(
-            f"intruder never confirmed as a threat; separation {result.min_separation_m:.2f} m"
-        )
+    assert result.detection["intruder_threat"], "the intruder was never confirmed as a threat"
     assert result.min_separation_m >= cfg.decision.safety_radius_m, result.as_json()["timeline"]

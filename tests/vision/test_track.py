@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -116,3 +117,14 @@ def test_an_object_of_constant_size_has_no_time_to_contact() -> None:
     """No looming, no time to contact."""
     track = _run(_moving(15))[-1][0]
     assert track.time_to_contact_s is None
+
+
+def test_growth_comes_from_the_measured_size_not_the_blocks() -> None:
+    """A detection's own size (``size_px``) drives the growth rate; its block box does not."""
+    cfg = TrackConfig(growth_alpha=1.0)
+    frames = []
+    for k in range(20):
+        det = _det(320.0, 240.0, vx=0.0, size=32)  # the blocks stay the same
+        frames.append((replace(det, size_px=10.0 * 1.02**k),))
+    track = _run(frames, cfg)[-1][0]
+    assert track.growth_per_frame == pytest.approx(math.log(1.02), rel=0.05)

@@ -1,0 +1,111 @@
+"""A detection's extent from its own pixels: centre and size finer than its blocks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from service.config import DetectConfig
+from service.messages import Detection
+from service.vision.extent import block_size_px, refine_extent
+
+CFG = DetectConfig()
+BLOCK = 16
+
+
+def _detection(bbox: tuple[int, int, int, int]) -> Detection:
+    x, y, w, h = bbox
+    return Detection(bbox, (x + w / 2, y + h / 2), (1.0, 0.0), 0.0, 1, 2.0)
+
+
+def _sky(seed: int, shape: tuple[int, int] = (240, 320), noise: float = 2.0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    rows = np.linspace(170.0, 200.0, shape[0])[:, None]  # a gentle gradient, as sky has
+    return rows + rng.normal(0.0, noise, shape) + np.zeros(shape)
+
+
+def _blocks_around(x0: float, y0: float, x1: float, y1: float) -> tuple[int, int, int, int]:
+    bx0, by0 = int(x0 // BLOCK) * BLOCK, int(y0 // BLOCK) * BLOCK
+    bx1, by1 = (int(x1 // BLOCK) + 1) * BLOCK, (int(y1 // BLOCK) + 1) * BLOCK
+    return bx0, by0, bx1 - bx0, by1 - by0
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    rect=st.tuples(
+        st.floats(100.0, 220.0), st.floats(80.0, 160.0), st.floats(6.0, 30.0), st.floats(4.0, 20.0)
+    ),
+    dark=st.booleans(),
+    seed=st.integers(0, 1000),
+)
+def test_an_object_on_sky_gets_its_own_centre_and_size(
+    rect: tuple[float, float, float, float], dark: bool, seed: int
+) -> None:
+    """A rectangle on noisy sky, found as whole blocks: the refined centre is within half a pixel
+    and the size within 10 % of the rectangle's (partial pixels at its edges included)."""
+    cx, cy, w, h = rect
+    sky = _sky(seed)
+    ys, xs = np.indices(sky.shape)
+    # Exact area coverage of each pixel [i, i+1) by the rectangle [x0, x1) x [y0, y1).
+    x0, x1, y0, y1 = cx - w / 2, cx + w / 2, cy - h / 2, cy + h / 2
+    cover = np.clip(np.minimum(xs + 1, x1) - np.maximum(xs, x0), 0, 1) * np.clip(
+        np.minimum(ys + 1, y1) - np.maximum(ys, y0), 0, 1
+    )
+    image = np.clip(sky + (-90.0 if dark else 60.0) * cover, 0, 255).astype(np.uint8)
+    det = _detection(_blocks_around(x0, y0, x1, y1))
+    out = refine_extent(det, image, BLOCK, CFG)
+    # Pixel i's centre is at index i: the rectangle's centre in index coordinates is c - 0.5.
+    assert out.center_px[0] == pytest.approx(cx - 0.5, abs=0.5)
+    assert out.center_px[1] == pytest.approx(cy - 0.5, abs=0.5)
+    assert out.size_px == pytest.approx(math.sqrt(w * h), rel=0.1)
+    bx, by, bw, bh = out.bbox_px
+    assert bx <= x0 + 1
+    assert by <= y0 + 1
+    assert bx + bw >= x1 - 1
+    assert by + bh >= y1 - 1
+
+
+def test_a_textured_background_keeps_the_blocks() -> None:
+    """Over texture the background's spread swamps the object: the blocks' estimate stays."""
+    rng = np.random.default_rng(3)
+    image = rng.integers(0, 256, (240, 320)).astype(np.uint8)
+    image[100:110, 150:162] = 0
+    det = _detection((144, 96, 32, 16))
+    out = refine_extent(det, image, BLOCK, CFG)
+    assert out.bbox_px == det.bbox_px
+    assert out.center_px == det.center_px
+    assert out.size_px == pytest.approx(block_size_px(det))
+
+
+def test_an_object_overflowing_the_window_keeps_the_blocks() -> None:
+    """Only part of a large object moved enough to be found: its pixels run past the window, and
+    the extent cannot be measured there."""
+    image = _sky(1).astype(np.uint8)
+    image[40:200, 60:260] = 30
+    det = _detection((144, 96, 16, 16))
+    out = refine_extent(det, image, BLOCK, CFG)
+    assert out.bbox_px == det.bbox_px
+    assert out.size_px == pytest.approx(block_size_px(det))
+
+
+def test_nothing_standing_out_keeps_the_blocks() -> None:
+    """Plain sky inside the blocks (a detection from flow alone): nothing to measure."""
+    image = _sky(2).astype(np.uint8)
+    det = _detection((144, 96, 16, 16))
+    out = refine_extent(det, image, BLOCK, CFG)
+    assert out.center_px == det.center_px
+    assert out.size_px == pytest.approx(16.0)
+
+
+def test_an_object_at_the_frame_edge_keeps_the_blocks() -> None:
+    """The window is clipped at the frame's edge; an object touching it may go on past it."""
+    image = _sky(4).astype(np.uint8)
+    image[0:6, 0:9] = 20
+    det = _detection((0, 0, 16, 16))
+    out = refine_extent(det, image, BLOCK, CFG)
+    assert out.bbox_px == det.bbox_px
+    assert out.size_px == pytest.approx(16.0)
