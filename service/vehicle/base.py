@@ -27,9 +27,10 @@ from __future__ import annotations
 import asyncio
 import enum
 import math
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from types import MappingProxyType
+from typing import Final, Protocol, runtime_checkable
 
 from service.messages import Command, CommandKind, Telemetry
 
@@ -145,6 +146,27 @@ def command_problem(cmd: Command) -> str | None:
         if str(severity).lower() not in STATUSTEXT_SEVERITIES:
             return f"statustext: severity={severity!r} is not one of {STATUSTEXT_SEVERITIES}"
     return None
+
+
+#: The flight mode (MAVSDK FlightMode name) each command leaves an obeying PX4 in.
+_MODE_AFTER: Final[Mapping[CommandKind, str]] = MappingProxyType(
+    {
+        CommandKind.VELOCITY_BODY: "OFFBOARD",
+        CommandKind.VELOCITY_NED: "OFFBOARD",
+        CommandKind.STOP_SETPOINTS: "HOLD",
+        CommandKind.HOLD: "HOLD",
+        CommandKind.GOTO: "HOLD",  # PX4 flies a reposition in Hold (AUTO.LOITER)
+        CommandKind.RESUME_MISSION: "MISSION",
+        CommandKind.RETURN_TO_LAUNCH: "RETURN_TO_LAUNCH",
+    }
+)
+
+
+def mode_after(cmd: Command) -> str | None:
+    """The flight mode ``cmd`` leaves an obeying autopilot in (None: it changes no mode)."""
+    if cmd.kind is CommandKind.SET_MODE:
+        return str(cmd.args["mode"]).upper()
+    return _MODE_AFTER.get(cmd.kind)
 
 
 def no_telemetry(t_receive: float = 0.0) -> Telemetry:

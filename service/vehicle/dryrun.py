@@ -4,12 +4,19 @@ and none is sent.
 Telemetry may still come from a real autopilot: wrap a read-only `MavsdkVehicle` so the
 pipeline sees the real flight while the autopilot hears nothing from us. Without a source the
 telemetry stays invalid and the link down.
+
+Shadow mode: the vehicle never takes the mode a would-be command asks for, and the decision
+logic would read that as a pilot override after the first command and fall silent (YIELDED).
+So the telemetry shows the flight mode the command would have left the vehicle in, for as long
+as the real mode stays what it was when that command was decided; a real mode change (the pilot,
+a failsafe, the mission's end) ends the shadow and shows through, as it would in flight.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import AsyncIterator, Sequence
+from dataclasses import dataclass, replace
 
 import structlog
 
@@ -22,10 +29,17 @@ from service.vehicle.base import (
     LinkEventHub,
     Vehicle,
     command_problem,
+    mode_after,
     no_telemetry,
 )
 
 log = structlog.get_logger()
+
+
+@dataclass(frozen=True, slots=True)
+class _Shadow:
+    mode: str  # what the would-be commands left the vehicle in
+    real_mode: str  # the real flight mode when the shadow began
 
 
 class DryRunVehicle:
@@ -44,6 +58,7 @@ class DryRunVehicle:
         self._hub = LinkEventHub()  # used only without a source: then it never reports a link
         self._log: list[CommandRecord] = []
         self._t_last_setpoint_s = -float("inf")
+        self._shadow: _Shadow | None = None
 
     async def connect(self) -> None:
         if self._source is not None:
@@ -55,7 +70,16 @@ class DryRunVehicle:
         self._hub.close()
 
     def telemetry(self) -> Telemetry:
-        return self._source.telemetry() if self._source is not None else no_telemetry()
+        """The source's telemetry, with the shadow flight mode while there is one."""
+        real = self._source.telemetry() if self._source is not None else no_telemetry()
+        shadow = self._shadow
+        if shadow is None or not real.valid:
+            return real
+        if real.flight_mode != shadow.real_mode or real.flight_mode == shadow.mode:
+            self._shadow = None  # the vehicle changed mode by itself, or we handed back
+            log.info("dry_run_shadow_ended", shadow_mode=shadow.mode, real_mode=real.flight_mode)
+            return real
+        return replace(real, flight_mode=shadow.mode)
 
     def link_events(self) -> AsyncIterator[LinkEvent]:
         return self._source.link_events() if self._source is not None else self._hub.subscribe()
@@ -92,5 +116,18 @@ class DryRunVehicle:
                 if cmd.kind is not CommandKind.STATUSTEXT:
                     self._t_last_setpoint_s = -float("inf")  # a mode command ends the stream
                 log.info("would_send", frame_id=cmd.frame_id, **fields)
+        if result.ok:
+            self._follow(cmd)
         self._log.append(CommandRecord(now, cmd, result))
         return result
+
+    def _follow(self, cmd: Command) -> None:
+        """Start or move the shadow mode to where ``cmd`` would have left the vehicle."""
+        target = mode_after(cmd)
+        if target is None or self._source is None:
+            return
+        real = self._source.telemetry()
+        if not real.valid:
+            return
+        base = self._shadow.real_mode if self._shadow is not None else real.flight_mode
+        self._shadow = _Shadow(target, base)

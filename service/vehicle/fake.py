@@ -26,18 +26,8 @@ from service.vehicle.base import (
     LinkEventHub,
     LinkState,
     command_problem,
+    mode_after,
 )
-
-#: The flight mode (MAVSDK FlightMode name) each command leaves the vehicle in.
-_MODE_AFTER: dict[CommandKind, str] = {
-    CommandKind.VELOCITY_BODY: "OFFBOARD",
-    CommandKind.VELOCITY_NED: "OFFBOARD",
-    CommandKind.STOP_SETPOINTS: "HOLD",
-    CommandKind.HOLD: "HOLD",
-    CommandKind.GOTO: "HOLD",  # PX4 flies a reposition in Hold (AUTO.LOITER)
-    CommandKind.RESUME_MISSION: "MISSION",
-    CommandKind.RETURN_TO_LAUNCH: "RETURN_TO_LAUNCH",
-}
 
 
 class Failure(enum.StrEnum):
@@ -203,7 +193,7 @@ class RecordingVehicle:
 
         if cmd.kind is not CommandKind.STATUSTEXT:
             self._streaming = False  # any mode command ends a stream
-        target = self._target_mode(cmd)
+        target = mode_after(cmd)
         if failure is Failure.UNCONFIRMED and target is not None:
             detail = f"mode {target} not confirmed"
             if is_setpoint:
@@ -231,12 +221,6 @@ class RecordingVehicle:
                     del self._scripts[key]
             return script.failure
         return None
-
-    @staticmethod
-    def _target_mode(cmd: Command) -> str | None:
-        if cmd.kind is CommandKind.SET_MODE:
-            return str(cmd.args["mode"]).upper()
-        return _MODE_AFTER.get(cmd.kind)
 
     def _record(self, cmd: Command, result: CommandResult) -> CommandResult:
         self._log.append(CommandRecord(self._clock(), cmd, result))

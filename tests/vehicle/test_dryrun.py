@@ -92,3 +92,59 @@ async def test_every_kind_returns_unsent(kind: CommandKind) -> None:
     args = {"text": "hello"} if kind is CommandKind.STATUSTEXT else {}
     result = await DryRunVehicle().execute(Command(kind, args))
     assert result.sent is False
+
+
+async def test_shadow_mode_shows_what_the_commands_would_have_done() -> None:
+    """After a would-be HOLD the telemetry shows HOLD (the real vehicle still flies its mission),
+    so the decision logic does not take its own unsent command for a pilot override."""
+    source = RecordingVehicle()
+    vehicle = DryRunVehicle(source)
+    await vehicle.connect()
+    assert vehicle.telemetry().flight_mode == "MISSION"
+    await vehicle.execute(Command(CommandKind.HOLD))
+    assert source.telemetry().flight_mode == "MISSION"
+    assert vehicle.telemetry().flight_mode == "HOLD"
+    await vehicle.execute(velocity())
+    assert vehicle.telemetry().flight_mode == "OFFBOARD"
+    assert vehicle.telemetry().position_ned_m == source.telemetry().position_ned_m
+    await vehicle.close()
+
+
+async def test_handing_back_ends_the_shadow() -> None:
+    """A would-be resume of the mission the vehicle is really flying: the real mode again."""
+    source = RecordingVehicle()
+    vehicle = DryRunVehicle(source)
+    await vehicle.connect()
+    await vehicle.execute(Command(CommandKind.HOLD))
+    await vehicle.execute(Command(CommandKind.RESUME_MISSION))
+    with capture_logs() as logs:
+        assert vehicle.telemetry().flight_mode == "MISSION"
+    assert [e["event"] for e in logs] == ["dry_run_shadow_ended"]
+    source.set_telemetry(flight_mode="POSCTL")
+    assert vehicle.telemetry().flight_mode == "POSCTL"
+    await vehicle.close()
+
+
+async def test_a_real_mode_change_shows_through_the_shadow() -> None:
+    """The pilot switches mode during a shadowed hold: that change is real and must be seen."""
+    source = RecordingVehicle()
+    vehicle = DryRunVehicle(source)
+    await vehicle.connect()
+    await vehicle.execute(Command(CommandKind.HOLD))
+    assert vehicle.telemetry().flight_mode == "HOLD"
+    source.set_telemetry(flight_mode="POSCTL")
+    assert vehicle.telemetry().flight_mode == "POSCTL"
+    source.set_telemetry(flight_mode="MISSION")
+    assert vehicle.telemetry().flight_mode == "MISSION"  # the shadow does not come back
+    await vehicle.close()
+
+
+async def test_refused_commands_leave_no_shadow() -> None:
+    """A malformed command would not have changed anything."""
+    source = RecordingVehicle()
+    vehicle = DryRunVehicle(source)
+    await vehicle.connect()
+    result = await vehicle.execute(Command(CommandKind.SET_MODE, {}))
+    assert not result.ok
+    assert vehicle.telemetry().flight_mode == "MISSION"
+    await vehicle.close()
