@@ -213,9 +213,9 @@ class DecisionConfig(_Section):
 
     allowed_modes: tuple[str, ...] = ("MISSION", "HOLD", "POSCTL", "OFFBOARD")
     action: Literal["avoid", "hold", "reroute"] = "avoid"
-    max_speed_m_s: float = Field(3.0, gt=0.0, le=15.0)
+    max_speed_m_s: float = Field(5.0, gt=0.0, le=15.0)
     max_avoid_s: float = Field(6.0, gt=0.0)
-    min_avoid_s: float = Field(0.0, ge=0.0)  # a sidestep lasts at least this (0: until clear)
+    min_avoid_s: float = Field(2.0, ge=0.0)  # a sidestep lasts at least this (0: until clear)
     clear_s: float = Field(2.0, gt=0.0)  # T_clear: path clear this long before resuming
     min_altitude_m: float = Field(5.0, ge=0.0)  # no vertical escape below this
     max_retriggers: int = Field(2, ge=0)  # per track, then hold for the operator

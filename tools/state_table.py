@@ -126,6 +126,9 @@ def _reach(target: State, cfg: DecisionConfig) -> _Flight | None:
         flight.step(Event.RETRIGGER_LIMIT)
     elif target is not State.MONITOR:
         flight.step(Event.THREAT_AVOID)  # avoid
+        started = flight.now
+        while flight.now - started < cfg.min_avoid_s:  # its shortest run, still threatened
+            flight.step(Event.THREAT_AVOID)
         if target is not State.AVOID:
             flight.step()  # the path clears: hold
         if target is State.YIELDED:

@@ -151,6 +151,9 @@ def reach(target: State, cfg: DecisionConfig = CFG, now: float = 100.0) -> Sim:
     # A threat whose predicted contact is within the next step: the path clear after it ends the
     # sidestep at once (a later contact keeps it going: see the pass-by tests).
     sim.tick(ThreatLevel.AVOID, ttc_s=0.05)
+    started = sim.now
+    while sim.now - started < cfg.min_avoid_s:  # the sidestep's shortest run, still threatened
+        sim.tick(ThreatLevel.AVOID, ttc_s=0.05)
     if target is State.AVOID:
         return sim
     sim.tick()
@@ -880,7 +883,7 @@ def test_min_avoid_keeps_the_sidestep_going_through_an_early_clear() -> None:
 def test_sidestep_runs_until_the_threats_predicted_contact() -> None:
     """A clear path before the threat's time to contact is the object out of view beside us, not
     gone: the sidestep goes on until the contact time has passed, then hovers."""
-    sim = Sim()
+    sim = Sim(DecisionConfig(min_avoid_s=0.0))  # the contact alone sets the sidestep's length
     sim.tick()
     sim.tick(ThreatLevel.AVOID, ttc_s=1.5)
     assert sim.state.state is State.AVOID
