@@ -103,7 +103,6 @@ class TrackMemory:
     track_id: int
     frame_id: int
     t_s: float
-    bearing_ned: Vec3  # unit
     los_rate_ned: Vec3  # d(bearing)/dt fitted over los_window_s, rad/s (its norm: the LOS rate)
     streak: int
     samples: tuple[tuple[float, Vec3], ...] = ()  # (t, bearing) inside los_window_s, oldest first
@@ -222,7 +221,9 @@ def _assess_track(
     in_corridor = angle_deg <= cfg.corridor_deg
     in_caution = angle_deg <= cfg.caution_deg
 
-    los_rate_ned = _los_rate_ned(track, prev, view, bearing_ned)
+    t_s = _now_s(prev, tracks)
+    samples = _samples(prev, t_s, bearing_ned, cfg.los_window_s)
+    los_rate_ned = _los_rate_ned(track, samples, prev, view)
     los_rate_deg_s = math.degrees(norm(los_rate_ned))
 
     growth_per_s = track.growth_per_frame * tracks.fps
@@ -279,16 +280,17 @@ def _assess_track(
     mem = TrackMemory(
         track_id=track.track_id,
         frame_id=tracks.frame_id,
-        t_s=_now_s(prev, tracks),
-        bearing_ned=bearing_ned,
+        t_s=t_s,
         los_rate_ned=los_rate_ned,
         streak=streak,
-        samples=_samples(prev, view, bearing_ned),
+        samples=samples,
     )
     return threat, mem
 
 
-def _los_rate_ned(track: Track, prev: TrackMemory | None, view: _View, bearing_ned: Vec3) -> Vec3:
+def _los_rate_ned(
+    track: Track, samples: tuple[tuple[float, Vec3], ...], prev: TrackMemory | None, view: _View
+) -> Vec3:
     """World-frame bearing rate (rad/s): the least-squares slope of the bearing over the last
     ``los_window_s`` (a centre jitters by a pixel or two from frame to frame: a difference of two
     frames turns that into tens of degrees per second).
@@ -296,8 +298,8 @@ def _los_rate_ned(track: Track, prev: TrackMemory | None, view: _View, bearing_n
     The first sight has no previous bearing: the track's image velocity over one frame stands in
     (it includes the vehicle's own rotation, which the later, world-frame fits do not).
     """
-    samples = _samples(prev, view, bearing_ned)
     if len(samples) < 2:
+        bearing_ned = samples[-1][1]
         x, y = track.center_px
         vx, vy = track.velocity_px_per_frame
         before_body = view.camera.pixel_to_bearing(x - vx, y - vy)
@@ -313,14 +315,11 @@ def _los_rate_ned(track: Track, prev: TrackMemory | None, view: _View, bearing_n
 
 
 def _samples(
-    prev: TrackMemory | None, view: _View, bearing_ned: Vec3
+    prev: TrackMemory | None, now_s: float, bearing_ned: Vec3, window_s: float
 ) -> tuple[tuple[float, Vec3], ...]:
-    """The track's recent bearings with this frame's, oldest first, inside ``los_window_s``."""
-    now = _now_s(prev, view.tracks)
+    """The track's recent bearings with this frame's, oldest first, inside ``window_s``."""
     older = prev.samples if prev is not None else ()
-    return tuple(
-        (t, b) for t, b in (*older, (now, bearing_ned)) if now - t <= view.cfg.los_window_s
-    )
+    return tuple((t, b) for t, b in (*older, (now_s, bearing_ned)) if now_s - t <= window_s)
 
 
 def _now_s(prev: TrackMemory | None, tracks: Tracks) -> float:
