@@ -217,6 +217,9 @@ class DecisionConfig(_Section):
     max_avoid_s: float = Field(6.0, gt=0.0)
     min_avoid_s: float = Field(2.0, ge=0.0)  # a sidestep lasts at least this (0: until clear)
     clear_s: float = Field(2.0, gt=0.0)  # T_clear: path clear this long before resuming
+    # A hold whose path stays blocked this long by an object that does not close in (one
+    # hovering in the path) goes around it: a sidestep, counted like a re-trigger.
+    blocked_s: float = Field(10.0, gt=0.0)
     min_altitude_m: float = Field(5.0, ge=0.0)  # no vertical escape below this
     max_retriggers: int = Field(2, ge=0)  # per track, then hold for the operator
     perception_timeout_s: float = Field(0.5, gt=0.0)

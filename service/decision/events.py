@@ -50,6 +50,7 @@ class Event(enum.StrEnum):
     THREAT_STOP = "threat_stop"
     AVOID_TIMEOUT = "avoid_timeout"
     THREAT_AVOID = "threat_avoid"
+    PATH_BLOCKED = "path_blocked"
     THREAT_CAUTION = "threat_caution"
     RESUME_CONFIRMED = "resume_confirmed"
     CLEAR_CONFIRMED = "clear_confirmed"
@@ -89,6 +90,7 @@ EVENTS: Mapping[Event, EventSpec] = MappingProxyType(
         Event.THREAT_STOP: EventSpec(Effect.HOLD, 52, "threat imminent"),
         Event.AVOID_TIMEOUT: EventSpec(Effect.HOLD, 51, "avoid timeout"),
         Event.THREAT_AVOID: EventSpec(Effect.AVOID, 40, "threat on path"),
+        Event.PATH_BLOCKED: EventSpec(Effect.AVOID, 39, "path blocked"),
         Event.THREAT_CAUTION: EventSpec(Effect.BLOCK_RESUME, 30, "object near path"),
         Event.RESUME_CONFIRMED: EventSpec(Effect.RELEASED, 25, "resume confirmed"),
         Event.CLEAR_CONFIRMED: EventSpec(Effect.RESUME, 20, "path clear"),

@@ -52,7 +52,9 @@ class State(enum.StrEnum):
 
 
 IN_CONTROL = frozenset({State.AVOID, State.HOLD, State.RESUME, State.OPERATOR_HOLD})
-_THREAT_EVENTS = frozenset({Event.THREAT_STOP, Event.THREAT_AVOID, Event.THREAT_CAUTION})
+_THREAT_EVENTS = frozenset(
+    {Event.THREAT_STOP, Event.THREAT_AVOID, Event.THREAT_CAUTION, Event.PATH_BLOCKED}
+)
 _LEVEL_EVENTS: Mapping[ThreatLevel, Event] = MappingProxyType(
     {
         ThreatLevel.STOP: Event.THREAT_STOP,
@@ -242,7 +244,15 @@ def detect(
     ):
         found.add(Event.RESUME_FAILED)
     if (
-        _would_engage(threat, state.state, cfg)
+        state.state is State.HOLD
+        and threat is Event.THREAT_CAUTION
+        and state.clear_since_s is None
+        and _elapsed(state.since_s, now) >= cfg.blocked_s
+        and cfg.action != "hold"
+    ):
+        found.add(Event.PATH_BLOCKED)
+    if (
+        (_would_engage(threat, state.state, cfg) or Event.PATH_BLOCKED in found)
         and inputs.assessment is not None
         and state.engagements_of(inputs.assessment.track_id) > cfg.max_retriggers
     ):
@@ -327,7 +337,7 @@ def _would_engage(threat: Event | None, state: State, cfg: DecisionConfig) -> bo
 
 
 def _is_engagement(event: Event | None, old: State, new: State) -> bool:
-    if event not in (Event.THREAT_AVOID, Event.THREAT_STOP):
+    if event not in (Event.THREAT_AVOID, Event.THREAT_STOP, Event.PATH_BLOCKED):
         return False
     return (new is State.AVOID and old is not State.AVOID) or (
         old not in IN_CONTROL and new in IN_CONTROL

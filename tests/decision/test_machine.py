@@ -923,3 +923,45 @@ def test_later_sightings_move_the_predicted_contact_on() -> None:
     assert sim.state.pass_by_s == pytest.approx(sim.now + 4.0)
     sim.tick(ThreatLevel.CAUTION, ttc_s=9.0)  # below AVOID: no contact is predicted
     assert sim.state.pass_by_s == pytest.approx(sim.now - 1 / 16 + 4.0)
+
+
+def test_a_path_blocked_for_blocked_s_is_gone_around() -> None:
+    """Something that stays in the path without closing in (a drone hovering there) holds us
+    for blocked_s; then sidestep goes around it instead of hovering until the battery ends."""
+    sim = reach(State.HOLD)
+    start = sim.now
+    while sim.now - start < CFG.blocked_s - 0.1:
+        sim.tick(ThreatLevel.CAUTION)
+        assert sim.state.state is State.HOLD
+    commands = sim.until(State.AVOID, limit=8, level=ThreatLevel.CAUTION)
+    assert sim.state.transition is not None
+    assert sim.state.transition.cause == Event.PATH_BLOCKED.value
+    assert CommandKind.VELOCITY_BODY in _kinds(commands)
+    assert CommandKind.STATUSTEXT in _kinds(commands)
+
+
+def test_going_around_is_bounded_by_the_retrigger_limit() -> None:
+    """A blockage that is still there after each detour ends in a hold for the operator."""
+    sim = reach(State.HOLD)
+    detours = 0
+    for _ in range(4000):
+        sim.tick(ThreatLevel.CAUTION)
+        t = sim.state.transition
+        if t is not None and t.new is State.AVOID:
+            assert t.cause == Event.PATH_BLOCKED.value
+            detours += 1
+        if sim.state.state is State.OPERATOR_HOLD:
+            break
+    assert sim.state.state is State.OPERATOR_HOLD
+    assert 1 <= detours <= CFG.max_retriggers + 1
+
+
+def test_action_hold_never_goes_around() -> None:
+    """With action = "hold" a blocked path keeps us hovering (for the operator to decide)."""
+    cfg = DecisionConfig(action="hold")
+    sim = reach(State.MONITOR, cfg)
+    sim.tick(ThreatLevel.STOP)
+    assert sim.state.state is State.HOLD
+    for _ in range(int(2 * cfg.blocked_s * 16)):
+        sim.tick(ThreatLevel.CAUTION)
+        assert sim.state.state is State.HOLD
