@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import AsyncIterator
+
 import pytest
 from structlog.testing import capture_logs
 
@@ -94,12 +96,22 @@ async def test_every_kind_returns_unsent(kind: CommandKind) -> None:
     assert result.sent is False
 
 
-async def test_shadow_mode_shows_what_the_commands_would_have_done() -> None:
-    """After a would-be HOLD the telemetry shows HOLD (the real vehicle still flies its mission),
-    so the decision logic does not take its own unsent command for a pilot override."""
+@pytest.fixture
+async def shadowed() -> AsyncIterator[tuple[RecordingVehicle, DryRunVehicle]]:
+    """A dry run over a recording vehicle that flies a mission: (the real one, the dry run)."""
     source = RecordingVehicle()
     vehicle = DryRunVehicle(source)
     await vehicle.connect()
+    yield source, vehicle
+    await vehicle.close()
+
+
+async def test_shadow_mode_shows_what_the_commands_would_have_done(
+    shadowed: tuple[RecordingVehicle, DryRunVehicle],
+) -> None:
+    """After a would-be HOLD the telemetry shows HOLD (the real vehicle still flies its mission),
+    so the decision logic does not take its own unsent command for a pilot override."""
+    source, vehicle = shadowed
     assert vehicle.telemetry().flight_mode == "MISSION"
     await vehicle.execute(Command(CommandKind.HOLD))
     assert source.telemetry().flight_mode == "MISSION"
@@ -107,14 +119,13 @@ async def test_shadow_mode_shows_what_the_commands_would_have_done() -> None:
     await vehicle.execute(velocity())
     assert vehicle.telemetry().flight_mode == "OFFBOARD"
     assert vehicle.telemetry().position_ned_m == source.telemetry().position_ned_m
-    await vehicle.close()
 
 
-async def test_handing_back_ends_the_shadow() -> None:
+async def test_handing_back_ends_the_shadow(
+    shadowed: tuple[RecordingVehicle, DryRunVehicle],
+) -> None:
     """A would-be resume of the mission the vehicle is really flying: the real mode again."""
-    source = RecordingVehicle()
-    vehicle = DryRunVehicle(source)
-    await vehicle.connect()
+    source, vehicle = shadowed
     await vehicle.execute(Command(CommandKind.HOLD))
     await vehicle.execute(Command(CommandKind.RESUME_MISSION))
     with capture_logs() as logs:
@@ -122,29 +133,26 @@ async def test_handing_back_ends_the_shadow() -> None:
     assert [e["event"] for e in logs] == ["dry_run_shadow_ended"]
     source.set_telemetry(flight_mode="POSCTL")
     assert vehicle.telemetry().flight_mode == "POSCTL"
-    await vehicle.close()
 
 
-async def test_a_real_mode_change_shows_through_the_shadow() -> None:
+async def test_a_real_mode_change_shows_through_the_shadow(
+    shadowed: tuple[RecordingVehicle, DryRunVehicle],
+) -> None:
     """The pilot switches mode during a shadowed hold: that change is real and must be seen."""
-    source = RecordingVehicle()
-    vehicle = DryRunVehicle(source)
-    await vehicle.connect()
+    source, vehicle = shadowed
     await vehicle.execute(Command(CommandKind.HOLD))
     assert vehicle.telemetry().flight_mode == "HOLD"
     source.set_telemetry(flight_mode="POSCTL")
     assert vehicle.telemetry().flight_mode == "POSCTL"
     source.set_telemetry(flight_mode="MISSION")
     assert vehicle.telemetry().flight_mode == "MISSION"  # the shadow does not come back
-    await vehicle.close()
 
 
-async def test_refused_commands_leave_no_shadow() -> None:
+async def test_refused_commands_leave_no_shadow(
+    shadowed: tuple[RecordingVehicle, DryRunVehicle],
+) -> None:
     """A malformed command would not have changed anything."""
-    source = RecordingVehicle()
-    vehicle = DryRunVehicle(source)
-    await vehicle.connect()
+    _, vehicle = shadowed
     result = await vehicle.execute(Command(CommandKind.SET_MODE, {}))
     assert not result.ok
     assert vehicle.telemetry().flight_mode == "MISSION"
-    await vehicle.close()
