@@ -25,6 +25,21 @@ def whole_number(minimum: int) -> Callable[[str], int]:
     return parse
 
 
+def positive_number(noun: str = "number") -> Callable[[str], float]:
+    """A finite number above 0; ``noun`` names it in the messages ("number of seconds")."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {noun}, got {text!r}") from None
+        if not (math.isfinite(value) and value > 0.0):
+            raise argparse.ArgumentTypeError(f"must be a positive {noun}, got {text!r}")
+        return value
+
+    return parse
+
+
 def speedup(text: str) -> float:
     """A simulation speed-up factor in (0, MAX_SPEEDUP]."""
     try:

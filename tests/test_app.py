@@ -9,9 +9,8 @@ import os
 import signal
 import socket
 import sys
-import tempfile
 import threading
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
@@ -166,19 +165,6 @@ async def test_debug_frames_when_enabled(world: World) -> None:
 
 
 # --- sd_notify -----------------------------------------------------------------------------------
-
-
-@pytest.fixture
-def notify_socket() -> Iterator[tuple[socket.socket, str]]:
-    directory = tempfile.mkdtemp(prefix="sdn-")  # short: unix socket paths max ~107 bytes
-    path = str(Path(directory) / "notify")
-    receiver = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    receiver.bind(path)
-    receiver.setblocking(False)
-    yield receiver, path
-    receiver.close()
-    os.unlink(path)
-    os.rmdir(directory)
 
 
 async def receive_until(

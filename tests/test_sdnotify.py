@@ -5,8 +5,6 @@ from __future__ import annotations
 import asyncio
 import os
 import socket
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -24,20 +22,6 @@ class FakeClock:
 
     def __call__(self) -> float:
         return self.t
-
-
-@pytest.fixture
-def notify_socket() -> Iterator[tuple[socket.socket, str]]:
-    """A datagram socket standing in for systemd's, and the NOTIFY_SOCKET naming it."""
-    directory = tempfile.mkdtemp(prefix="sdn-")  # short: unix socket paths max ~107 bytes
-    path = str(Path(directory) / "notify")
-    receiver = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    receiver.bind(path)
-    receiver.setblocking(False)
-    yield receiver, path
-    receiver.close()
-    os.unlink(path)
-    os.rmdir(directory)
 
 
 async def receive(receiver: socket.socket) -> dict[str, str]:

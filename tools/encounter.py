@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,7 +25,7 @@ from typing import Any, TextIO
 
 from tqdm import tqdm
 
-from service.cli_args import speedup, whole_number
+from service.cli_args import positive_number, speedup, whole_number
 from service.config import Config, LoggingConfig, load_config
 from service.errors import ConfigError
 from service.logs import configure_logging
@@ -43,16 +42,6 @@ from service.sim.encounter import (
 #: frame rate, TTC thresholds, clear/avoid timers, MAVSDK's 20 Hz setpoints), so any speed-up
 #: rescales all of those in simulated time; 1 keeps the closed loop as it would fly.
 DEFAULT_SPEEDUP = 1.0
-
-
-def _positive_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
-    return value
 
 
 def _vehicle_url(text: str) -> str:
@@ -106,7 +95,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--timeout",
-        type=_positive_seconds,
+        type=positive_number("number of seconds"),
         default=240.0,
         metavar="S",
         help="wall seconds per encounter (default 240)",

@@ -40,6 +40,7 @@ from typing import Any, Final, Self
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from service.cli_args import positive_number
 from service.sim.px4.autopilot import AutopilotSettings, Px4Autopilot, VehicleTruth
 from service.sim.px4.geo import GeoPoint
 from service.sim.px4.modes import FlightMode, parse_flight_mode
@@ -483,16 +484,6 @@ def _bind_host_port(text: str) -> tuple[str, int]:
     return _host_port(text, allow_zero=True)
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return value
-
-
 def _home(text: str) -> tuple[float, float, float]:
     parts = text.split(",")
     if len(parts) != 3:
@@ -543,14 +534,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--speedup",
-        type=_positive_float,
+        type=positive_number(),
         default=1.0,
         metavar="X",
         help="simulated time runs X times faster than wall time (default 1)",
     )
     parser.add_argument(
         "--duration",
-        type=_positive_float,
+        type=positive_number(),
         default=None,
         metavar="S",
         help="stop after S simulated seconds (default: run until interrupted)",
