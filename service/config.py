@@ -54,6 +54,13 @@ class FlowConfig(_Section):
     # Blocks weighing less than this take their vector partly (all of it at weight 0) from
     # their trusted neighbourhood; their weight stays as it was. 0 turns it off.
     fill_below: float = Field(0.3, ge=0.0, le=1.0)
+    # Blocks the ego-motion does not explain (their motion-compensated difference stands out
+    # by the detector's change_ratio, yet their vector is the background's: an object faster
+    # than the candidates reach, or smaller than its block) are searched again this far around
+    # the ego-motion's vector, working px (0: off), the most changed first, at most
+    # ``rescan_blocks`` of them per frame.
+    rescan_radius_px: int = Field(10, ge=0, le=32)
+    rescan_blocks: int = Field(16, ge=1, le=256)
 
 
 class EgoMotionConfig(_Section):
@@ -200,6 +207,9 @@ class ThreatConfig(_Section):
     corridor_deg: float = Field(12.0, gt=0.0, le=60.0)  # half-angle of the potential path
     caution_deg: float = Field(25.0, gt=0.0, le=90.0)
     max_los_rate_deg_s: float = Field(3.0, gt=0.0)  # small line-of-sight rate = collision course
+    # ... or the miss it predicts is within this many object sizes: LOS rate x time to contact
+    # / angular size (range-free; a close object on a collision course sweeps fast)
+    max_miss_sizes: float = Field(6.0, ge=0.0)
     min_growth_per_s: float = Field(0.05, ge=0.0)  # looming needed to call it approaching
     avoid_ttc_s: float = Field(6.0, gt=0.0)
     stop_ttc_s: float = Field(2.5, gt=0.0)

@@ -110,6 +110,7 @@ class Track:
     growth_per_frame: float  # d(size)/dt / size, 1/frame; > 0 when looming
     time_to_contact_s: float | None  # size / (d size / dt), where growth is measurable
     last_detection: Detection | None
+    size_px: float = 0.0  # the object's size over its recent hits (median), px; 0: unknown
 
 
 @dataclass(frozen=True, slots=True)

@@ -5,8 +5,11 @@ hovering or flying away from the camera's view; or a given direction while sides
 its line-of-sight (LOS) rate in the world frame (so the vehicle's own rotation does not count),
 looming (size growth) and time to contact. A growing object at a steady bearing is on a collision
 course wherever it is inside the caution cone (a converging crosser arrives at our path when we
-do); a growing object whose bearing sweeps fast is crossing and will pass. AVOID and STOP need
-``confirm_frames`` consecutive assessments; until then the track counts as CAUTION. Pure.
+do), and so is one whose bearing sweeps, but too slowly for it to get out of the way: the miss it
+predicts (LOS rate x time to contact / angular size, in object sizes, range-free) is small; a
+growing object whose bearing sweeps fast for its size and closing speed is crossing and will
+pass. AVOID and STOP need ``confirm_frames`` consecutive assessments; until then the track counts
+as CAUTION. Pure.
 """
 
 from __future__ import annotations
@@ -67,8 +70,12 @@ class TrackThreat:
     los_rate_deg_s: float  # world-frame bearing rate, smoothed
     growth_per_s: float  # looming: d(size)/dt / size
     time_to_contact_s: float | None
+    # the predicted miss in object sizes: LOS rate x time to contact / angular size
+    miss_sizes: float | None
     looming: bool  # growth_per_s >= min_growth_per_s
-    collision_course: bool  # looming at a steady bearing (los_rate <= max_los_rate_deg_s)
+    # looming at a steady bearing (los_rate <= max_los_rate_deg_s) or on a predicted miss
+    # within max_miss_sizes
+    collision_course: bool
     raw_level: ThreatLevel  # this frame alone
     level: ThreatLevel  # after confirmation over confirm_frames
     streak: int  # consecutive assessments with raw_level >= AVOID
@@ -231,7 +238,9 @@ def _assess_track(
     if ttc_s is None and growth_per_s > 0.0:
         ttc_s = 1.0 / growth_per_s
     looming = growth_per_s > 0.0 and growth_per_s >= cfg.min_growth_per_s
-    collision = looming and los_rate_deg_s <= cfg.max_los_rate_deg_s
+    miss = _miss_sizes(track, los_rate_ned, ttc_s, view.camera)
+    steady = los_rate_deg_s <= cfg.max_los_rate_deg_s
+    collision = looming and (steady or (miss is not None and miss <= cfg.max_miss_sizes))
 
     if not in_caution:
         raw = ThreatLevel.NONE
@@ -254,8 +263,10 @@ def _assess_track(
     if looming:
         reasons.append(f"closing ttc {ttc_s:.1f}s" if ttc_s is not None else "closing")
     if in_caution:
-        sweep = "steady bearing" if los_rate_deg_s <= cfg.max_los_rate_deg_s else "crossing"
+        sweep = "steady bearing" if steady else ("converging" if collision else "crossing")
         reasons.append(f"{sweep} {los_rate_deg_s:.1f}deg/s")
+        if miss is not None and looming:
+            reasons.append(f"miss {miss:.1f} sizes")
     if level < raw:
         reasons.append(f"confirming {streak}/{cfg.confirm_frames}")
 
@@ -269,6 +280,7 @@ def _assess_track(
         los_rate_deg_s=los_rate_deg_s,
         growth_per_s=growth_per_s,
         time_to_contact_s=ttc_s,
+        miss_sizes=miss,
         looming=looming,
         collision_course=collision,
         raw_level=raw,
@@ -286,6 +298,24 @@ def _assess_track(
         samples=samples,
     )
     return threat, mem
+
+
+def _miss_sizes(
+    track: Track, los_rate_ned: Vec3, ttc_s: float | None, camera: CameraModel
+) -> float | None:
+    """How far (in its own sizes) the object will pass: with relative speed v across and
+    along the line of sight at range R, the LOS rate is v_across / R, the time to contact
+    R / v_along and the angular size S / R, so LOS rate x TTC / angular size = miss / S,
+    whatever R is. None without a time to contact or a size."""
+    size_px = (
+        track.size_px
+        if track.size_px > 0.0
+        else math.sqrt(max(track.bbox_px[2] * track.bbox_px[3], 1))
+    )
+    if ttc_s is None or size_px <= 0.0:
+        return None
+    angular_size = size_px / camera.fx_px
+    return norm(los_rate_ned) * ttc_s / angular_size
 
 
 def _los_rate_ned(

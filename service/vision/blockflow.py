@@ -38,7 +38,7 @@ blocks or pixels.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -65,6 +65,10 @@ class BlockFlow:
     sad: F32  # mean absolute difference at the chosen vector, grey levels
     block_px: int
     shape: tuple[int, int]  # working image (H, W)
+    # (rows, cols, 3): per-block mean of gx*gx, gx*gy, gy*gy of the current image (Sobel,
+    # grey levels per pixel): the directions its texture fixes the flow in (an edge only across
+    # itself); None where not computed
+    tensor: F32 | None = None
 
     @property
     def vectors(self) -> F32:
@@ -579,9 +583,19 @@ class _Tensor:
         An edge or a corrugated wall has a large gradient but a small lambda_min: its motion
         along itself is undetermined (the aperture problem), so it must not weigh much.
         """
-        half_tr = 0.5 * (self.sxx + self.syy)
-        disc = np.sqrt(np.maximum(0.25 * (self.sxx - self.syy) ** 2 + self.sxy**2, 0.0))
-        return _f32(np.maximum(half_tr - disc, 0.0))
+        return _lambda_min(self.sxx, self.sxy, self.syy)
+
+
+def _lambda_min(sxx: F32, sxy: F32, syy: F32) -> F32:
+    """The smaller eigenvalue of [[sxx, sxy], [sxy, syy]], elementwise."""
+    half_tr = 0.5 * (sxx + syy)
+    disc = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy**2, 0.0))
+    return _f32(np.maximum(half_tr - disc, 0.0))
+
+
+def _texture_weight(lam: F32, cfg: FlowConfig) -> F32:
+    """A block's weight for its texture: lambda_min against the configured floor."""
+    return _f32(lam / (lam + cfg.texture_floor**2))
 
 
 def _gradients(image: F32) -> tuple[F32, F32]:
@@ -822,8 +836,7 @@ def _weigh(
 ) -> BlockFlow:
     """Weights of the finest level's vectors, and the fill of the blocks that weigh little."""
     # Texture: the smaller eigenvalue of the structure tensor (an edge has one large one).
-    lam = tensor.lambda_min
-    w_tex = lam / (lam + cfg.texture_floor**2)
+    w_tex = _texture_weight(tensor.lambda_min, cfg)
     # Distinctness: how much the SAD rises around the minimum in the least-rising direction
     # (an edge only rises across itself). A block with a neighbour one pixel away lower than
     # its own vector is no minimum: it weighs nothing.
@@ -850,7 +863,101 @@ def _weigh(
         sad=np.asarray(centre, np.float32),
         block_px=n,
         shape=shape,
+        tensor=np.stack([tensor.sxx, tensor.sxy, tensor.syy], axis=-1),
     )
+
+
+# --- a second look at the blocks the ego-motion does not explain -------------------------------
+
+_RESCAN_GAIN = 0.5  # the new match's squared difference, at most this of the ego-motion's
+_RESCAN_DISTINCT = 0.5  # ... and of the best one more than _RESCAN_APART px from it
+_RESCAN_APART = 2
+_RESCAN_FLOOR = 1.0  # grey levels^2 per pixel: the squared difference that is no difference
+_RESCAN_NEAR = 1  # px: a match this close to the ego-motion's vector is no new motion
+
+
+def rescan(
+    prev: F32,
+    cur: F32,
+    flow: BlockFlow,
+    predicted: F32,
+    blocks: NDArray[np.intp],
+    *,
+    radius: int,
+    cfg: FlowConfig,
+) -> BlockFlow:
+    """The flow with ``blocks`` (flat indices) searched again, exhaustively within ``radius``
+    working px of ``predicted`` (rows, cols, 2: the ego-motion's vectors).
+
+    For the blocks whose content the ego-motion does not explain but whose vector is the
+    background's: an object moving faster than the candidate vectors reach, or one the
+    coarse levels averaged away (its block there is mostly background). The whole window is
+    compared (squared differences, ``cv2.matchTemplate``); the match replaces the block's
+    vector only where it is clearly better than the ego-motion's and a distinct minimum (an
+    edge, or the horizon, matches all along itself: those keep their vector). A replaced
+    block weighs what its texture says. Blocks within ``radius`` of no full window (at the
+    frame's edge) are skipped.
+    """
+    if radius <= 0 or blocks.size == 0:
+        return flow
+    n = flow.block_px
+    h, w = cur.shape
+    cols = flow.u.shape[1]
+    reach = radius + n
+    padded = cv2.copyMakeBorder(prev, reach, reach, reach, reach, cv2.BORDER_REPLICATE)
+    # Added to the best match: a perfect one (a flat edge matches perfectly all along itself,
+    # up to the rounding of matchTemplate) must still beat the others by the ratios.
+    floor = _RESCAN_FLOOR * n * n
+    u, v, weight = flow.u.copy(), flow.v.copy(), flow.weight.copy()
+    texture = None
+    if flow.tensor is not None:
+        t = flow.tensor
+        texture = _texture_weight(_lambda_min(t[..., 0], t[..., 1], t[..., 2]), cfg)
+    for k in blocks.tolist():
+        r, c = divmod(int(k), cols)
+        y0, x0 = r * n, c * n
+        if y0 + n > h or x0 + n > w:
+            continue  # a clipped edge block
+        # Where the ego-motion says the block was, in the padded previous image.
+        sx = round(x0 - float(predicted[r, c, 0])) + reach - radius
+        sy = round(y0 - float(predicted[r, c, 1])) + reach - radius
+        if sx < 0 or sy < 0 or sx + n + 2 * radius > w + 2 * reach:
+            continue
+        if sy + n + 2 * radius > h + 2 * reach:
+            continue
+        window = padded[sy : sy + n + 2 * radius, sx : sx + n + 2 * radius]
+        ssd = cv2.matchTemplate(window, cur[y0 : y0 + n, x0 : x0 + n], cv2.TM_SQDIFF)
+        _, _, (mx, my), _ = cv2.minMaxLoc(ssd)
+        best = float(ssd[my, mx]) + floor
+        # Within a pixel of the ego-motion's vector the finest level's refinement has looked
+        # (and its rounding is no new motion): only a match beyond that is news.
+        if max(abs(mx - radius), abs(my - radius)) <= _RESCAN_NEAR:
+            continue
+        ego = float(ssd[radius - 1 : radius + 2, radius - 1 : radius + 2].min())
+        if not best < _RESCAN_GAIN * ego:
+            continue
+        if not (0 < mx < 2 * radius and 0 < my < 2 * radius):
+            continue  # at the window's edge: the true minimum may lie beyond
+        apart = ssd.copy()
+        a = _RESCAN_APART
+        apart[max(my - a, 0) : my + a + 1, max(mx - a, 0) : mx + a + 1] = np.inf
+        if not best < _RESCAN_DISTINCT * float(apart.min()):
+            continue
+        at = float(ssd[my, mx])
+        dx = _parabola(float(ssd[my, mx - 1]), at, float(ssd[my, mx + 1]))
+        dy = _parabola(float(ssd[my - 1, mx]), at, float(ssd[my + 1, mx]))
+        # The block at x0 was at sx + mx + dx - reach in the previous image.
+        u[r, c] = x0 - (sx + mx + dx - reach)
+        v[r, c] = y0 - (sy + my + dy - reach)
+        if texture is not None:
+            weight[r, c] = max(float(weight[r, c]), float(texture[r, c]))
+    return replace(flow, u=u, v=v, weight=weight)
+
+
+def _parabola(left: float, centre: float, right: float) -> float:
+    """Offset of the minimum of the parabola through three equally spaced values, in [-0.5, 0.5]."""
+    den = left - 2.0 * centre + right
+    return float(np.clip(0.5 * (left - right) / den, -0.5, 0.5)) if den > 0 else 0.0
 
 
 # --- the search ---------------------------------------------------------------------------------

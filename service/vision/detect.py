@@ -125,6 +125,16 @@ def _in_view(flow: FlowField, res: Residual, gx: F32, gy: F32) -> NDArray[np.boo
     return np.asarray(covered >= _MIN_COVERAGE)
 
 
+def change_ratio(change: Change, above: float = 0.0) -> F32:
+    """Each block's change peak over what a background block there shows (see
+    ``_change_ratio``): how much of its change the ego-motion leaves unexplained. Blocks whose
+    ratio cannot exceed ``above`` (their peak is below ``above`` times the frame's typical
+    change, the least the ratio divides by) are 0: the ring medians cost."""
+    peak = change.peak
+    floor = max(float(np.median(peak)), _MIN_CHANGE)
+    return _change_ratio(peak, peak > above * floor)
+
+
 def _change_ratio(peak: F32, where: NDArray[np.bool_]) -> F32:
     """At the blocks ``where``, the change peak over what a background block there shows: the
     median over the ring of blocks two away (the local texture: a corrugated wall leaves more

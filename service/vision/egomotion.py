@@ -30,6 +30,7 @@ _MIN_BLOCKS = 8  # agreeing blocks below which no model is determined with any m
 _MAX_FIT_BLOCKS = 400  # a regular subsample keeps the spatial spread; 8 parameters need no more
 _MAX_SCORE_BLOCKS = 128  # the hypotheses are scored on a coarser subsample
 _HYPOTHESES = 24  # three-block affine samples tried
+_CONVERGED = 5e-5  # normalised units (~0.02 px): IRLS stops once a step moves no residual more
 _SEED = 20240611  # fixed: the fit is a pure function of its input
 # Spread (std of the agreeing blocks' positions along their narrower principal axis, in units
 # of half the frame diagonal) below which a model's extra parameters are not determined.
@@ -184,7 +185,9 @@ class _Fit:
             if solved is None:
                 break
             h_norm = solved
-            resid = _residuals(h_norm[None], nx, ny, npx, npy)[0]
+            last, resid = resid, _residuals(h_norm[None], nx, ny, npx, npy)[0]
+            if float(np.abs(resid - last).max()) < _CONVERGED:
+                break  # no block's residual moved: the weights would not change either
             # Huber inside the cut-off (full weight, then falling as 1/r), nothing beyond it:
             # an object or a mismatch loses all pull on the fit.
             w = self.w0 * np.where(resid <= self.huber, 1.0, self.huber / np.maximum(resid, 1e-12))

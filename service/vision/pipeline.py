@@ -24,8 +24,16 @@ from numpy.typing import NDArray
 from service.config import EgoMotionConfig, VisionConfig
 from service.errors import FrameError
 from service.messages import Detections, EgoMotion, FlowField, Tracks
-from service.vision.blockflow import BlockFlow, block_centers, block_flow
-from service.vision.detect import DetectorState, Focus, Residual, change_per_block, detect
+from service.vision.blockflow import BlockFlow, block_centers, block_flow, rescan
+from service.vision.detect import (
+    Change,
+    DetectorState,
+    Focus,
+    Residual,
+    change_per_block,
+    change_ratio,
+    detect,
+)
 from service.vision.egomotion import fit_egomotion, no_motion, predict
 from service.vision.extent import block_size_px, refine_extent
 from service.vision.frames import to_gray
@@ -49,6 +57,7 @@ class CompensatedFlow(FlowField):
     ego: EgoMotion | None = None
     change: F32 | None = None
     change_scale: float = 1.0
+    change_blocks: Change | None = None  # ``change`` per block (the detector's measure)
     tensor: F32 | None = None  # (rows, cols, 3): per block mean of gx*gx, gx*gy, gy*gy
     gray: NDArray[np.uint8] | None = None  # (H, W) input frame
 
@@ -136,7 +145,16 @@ class FlowEstimator:
         field = _to_field(bf, frame_id, t_capture, (h, w), pre.scale)
         ego = self._ego.fit(field)
         change = _compensated_difference(self._prev, pre.image, ego.matrix, pre.scale)
-        self._predicted = _working_prediction(bf, ego, pre.scale)
+        blocks = change_per_block(change, bf.u.shape, bf.block_px)
+        predicted = _working_prediction(bf, ego.matrix, pre.scale)
+        unexplained = _unexplained(blocks, self._cfg.detect.change_ratio, fc.rescan_blocks)
+        if fc.rescan_radius_px > 0 and unexplained.size:
+            bf = rescan(
+                self._prev, pre.image, bf, predicted, unexplained,
+                radius=fc.rescan_radius_px, cfg=fc,
+            )  # fmt: skip
+            field = _to_field(bf, frame_id, t_capture, (h, w), pre.scale)
+        self._predicted = predicted if ego.valid else None
         self._prev = pre.image
         self._last = bf
         return CompensatedFlow(
@@ -144,7 +162,8 @@ class FlowEstimator:
             ego=ego,
             change=change,
             change_scale=pre.scale,
-            tensor=_structure_tensor(pre.image, bf.u.shape, bf.block_px),
+            change_blocks=blocks,
+            tensor=bf.tensor,
             gray=gray,
         )
 
@@ -168,33 +187,27 @@ def _compensated_difference(prev: F32, cur: F32, matrix: F64, scale: float) -> F
     return np.asarray(cv2.absdiff(cur, warped), np.float32)
 
 
-def _structure_tensor(image: F32, grid: tuple[int, int], block_px: int) -> F32:
-    """(rows, cols, 3) per-block mean of gx*gx, gx*gy, gy*gy (Sobel, grey levels per pixel)."""
-    rows, cols = grid
-    h, w = image.shape
-    if rows * block_px != h or cols * block_px != w:
-        image = np.asarray(
-            cv2.copyMakeBorder(
-                image, 0, rows * block_px - h, 0, cols * block_px - w, cv2.BORDER_REPLICATE
-            ),
-            np.float32,
-        )
-    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    products = cv2.merge([gx * gx, gx * gy, gy * gy])
-    return np.asarray(cv2.resize(products, (cols, rows), interpolation=cv2.INTER_AREA), np.float32)
-
-
-def _working_prediction(bf: BlockFlow, ego: EgoMotion, scale: float) -> F32 | None:
-    """This frame's ego-motion as per-block flow on the working grid: the next frame's
-    global-motion candidate (the camera's motion changes little from frame to frame)."""
-    if not ego.valid:
-        return None
+def _working_prediction(bf: BlockFlow, matrix: F64, scale: float) -> F32:
+    """The ego-motion as per-block flow on the working grid: where the rescan looks, and the
+    next frame's global-motion candidate (the camera's motion changes little between frames)."""
     hs, ws = bf.shape
     xs, ys = block_centers(hs, ws, bf.block_px)
     gx, gy = np.meshgrid(xs, ys)
-    pu, pv = predict(_working_matrix(ego.matrix, scale), gx, gy)
+    pu, pv = predict(_working_matrix(matrix, scale), gx, gy)
     return np.stack([pu, pv], axis=-1).astype(np.float32)
+
+
+def _unexplained(blocks: Change, bar: float, most: int) -> NDArray[np.intp]:
+    """Flat indices of the inner blocks (content enters at the edge) whose change stands out
+    by ``bar`` (0: none), the most changed first, at most ``most``."""
+    if bar <= 0:
+        return np.zeros(0, np.intp)
+    ratio = change_ratio(blocks, above=bar)
+    ratio[0, :] = ratio[-1, :] = 0.0
+    ratio[:, 0] = ratio[:, -1] = 0.0
+    flat = ratio.ravel()
+    idx = np.flatnonzero(flat > bar)
+    return np.asarray(idx[np.argsort(-flat[idx], kind="stable")][:most], np.intp)
 
 
 def _to_field(
@@ -276,7 +289,9 @@ class Perceiver:
         change = None
         if isinstance(flow, CompensatedFlow) and flow.ego is not None:
             ego = flow.ego
-            if flow.change is not None:
+            if flow.change_blocks is not None:
+                change = flow.change_blocks
+            elif flow.change is not None:
                 block = max(round(flow.block_px / flow.change_scale), 1)
                 change = change_per_block(flow.change, flow.weight.shape, block)
         else:

@@ -14,6 +14,7 @@ fitted over its recent hits, gives a time to contact where it is measurable.
 from __future__ import annotations
 
 import math
+import statistics
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -24,6 +25,7 @@ from service.messages import Detection, Track
 from service.vision.extent import block_size_px
 
 F64 = NDArray[np.float64]
+_SIZE_HITS = 5  # a track's size: the median over this many recent hits (one bad extent is out)
 _MIN_GROWTH_PER_FRAME = 0.002  # below this, size change is noise: no time to contact
 _MIN_GROWTH_SAMPLES = 8  # hits the growth rate must be fitted over before it gives one
 
@@ -113,6 +115,7 @@ def _public(t: _TrackState, fps: float) -> Track:
         growth_per_frame=t.growth,
         time_to_contact_s=ttc,
         last_detection=t.last,
+        size_px=math.exp(statistics.median(s for _, s in t.sizes[-_SIZE_HITS:])),
     )
 
 

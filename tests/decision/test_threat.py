@@ -311,3 +311,53 @@ def test_los_rate_follows_a_steady_sweep() -> None:
         )
     assert a.tracks[0].los_rate_deg_s == pytest.approx(rate_deg_s, rel=0.05)
     assert not a.tracks[0].collision_course
+
+
+def _sweeping(size_px: float, ttc_s: float, rate_deg_s: float = 6.0) -> Assessment:
+    """A looming track of ``size_px`` whose bearing sweeps steadily at ``rate_deg_s``."""
+    memory = ThreatMemory()
+    for k in range(30):
+        x = CX + CAM.fx_px * math.tan(math.radians(rate_deg_s * k / FPS))
+        track = replace(_track(center=(x, CY), ttc_s=ttc_s), size_px=size_px)
+        a, memory = assess(_tracks(track, frame_id=k), _telemetry(), CAM, CFG, memory)
+    return a
+
+
+def test_a_close_object_sweeping_slowly_for_its_size_is_on_collision_course() -> None:
+    """LOS rate x time to contact / angular size is the miss in object sizes: a large (close)
+    object whose bearing sweeps 6 deg/s with 1.5 s to contact passes within two of its sizes."""
+    t = _sweeping(size_px=40.0, ttc_s=1.5).tracks[0]
+    expected = math.radians(6.0) * 1.5 / (40.0 / CAM.fx_px)
+    assert t.los_rate_deg_s > CFG.max_los_rate_deg_s
+    assert t.miss_sizes == pytest.approx(expected, rel=0.05)
+    assert t.miss_sizes < CFG.max_miss_sizes
+    assert t.collision_course
+    assert t.level is ThreatLevel.STOP
+    assert any("miss" in r for r in t.reasons)
+
+
+def test_a_small_object_sweeping_at_the_same_rate_passes_wide() -> None:
+    """The same sweep and time to contact on an object an eighth the size (eight times as far)
+    predicts a miss of many sizes: crossing, not a collision course."""
+    t = _sweeping(size_px=5.0, ttc_s=1.5).tracks[0]
+    assert t.miss_sizes is not None
+    assert t.miss_sizes > CFG.max_miss_sizes
+    assert not t.collision_course
+    assert t.level is ThreatLevel.CAUTION
+
+
+def test_the_miss_criterion_can_be_turned_off() -> None:
+    """max_miss_sizes = 0 leaves only the steady-bearing rule."""
+    memory = ThreatMemory()
+    cfg = CFG.model_copy(update={"max_miss_sizes": 0.0})
+    for k in range(30):
+        x = CX + CAM.fx_px * math.tan(math.radians(6.0 * k / FPS))
+        track = replace(_track(center=(x, CY), ttc_s=1.5), size_px=40.0)
+        a, memory = assess(_tracks(track, frame_id=k), _telemetry(), CAM, cfg, memory)
+    assert not a.tracks[0].collision_course
+
+
+def test_without_a_size_the_miss_uses_the_box() -> None:
+    """A track with no measured size (size_px 0) is judged by its box."""
+    t = _sweeping(size_px=0.0, ttc_s=1.5).tracks[0]
+    assert t.miss_sizes == pytest.approx(math.radians(6.0) * 1.5 / (10.0 / CAM.fx_px), rel=0.05)

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from service.config import FlowConfig
-from service.vision.blockflow import BlockFlow, block_centers, block_flow, grid_shape
+from service.vision.blockflow import BlockFlow, block_centers, block_flow, grid_shape, rescan
 
 F32 = NDArray[np.float32]
 CFG = FlowConfig()
@@ -193,3 +193,105 @@ def test_random_shift_of_texture_is_recovered(dx: float, dy: float, seed: int) -
     err = _inner(_errors(block_flow(prev, cur, CFG), dx, dy))
     assert float(np.median(err)) < 0.1
     assert float(np.quantile(err, 0.9)) < 0.3
+
+
+@pytest.mark.parametrize("subpixel", ["gradient", "parabola"])
+def test_the_structure_tensor_comes_with_the_flow(subpixel: str) -> None:
+    """Each block's mean gx*gx, gx*gy, gy*gy of the current image (Sobel, grey levels per
+    pixel): the directions its texture fixes the flow in, computed once for weights and
+    detection alike."""
+    h, w = 64, 96
+    prev, cur = _pair(_texture(h, w, seed=5), 1.0, 0.0, h, w)
+    bf = block_flow(prev, cur, CFG.model_copy(update={"subpixel": subpixel}))
+    assert bf.tensor is not None
+    assert bf.tensor.shape == (*bf.u.shape, 3)
+    gx = cv2.Sobel(cur, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(cur, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    n = CFG.block_px
+    rows, cols = bf.u.shape
+    for k, prod in enumerate((gx * gx, gx * gy, gy * gy)):
+        expected = prod.reshape(rows, n, cols, n).mean(axis=(1, 3))
+        # the outermost blocks see the replicated border
+        np.testing.assert_allclose(bf.tensor[1:-1, 1:-1, k], expected[1:-1, 1:-1], rtol=1e-4)
+
+
+def test_an_edge_has_its_structure_tensor_across_itself() -> None:
+    """A vertical step edge fixes only the horizontal motion: gx*gx, no gy*gy."""
+    prev = np.full((64, 96), 100.0, np.float32)
+    prev[:, 43:] = 160.0
+    cur = np.roll(prev, 1, axis=1)
+    bf = block_flow(prev, cur, CFG)
+    assert bf.tensor is not None
+    edge = bf.tensor[1:-1, 44 // CFG.block_px]
+    assert (edge[:, 0] > 100.0).all()
+    assert np.abs(edge[:, 1:]).max() < 1e-3
+
+
+def _fast_object(speed: int) -> tuple[F32, F32, tuple[int, int]]:
+    """A static textured background and a bright textured 8x8 patch that jumps ``speed`` px
+    to the right between the frames, filling block (4, 6) of the current frame."""
+    h, w = 80, 112
+    background = _texture(h, w, seed=11)[PAD : PAD + h, PAD : PAD + w].copy()
+    patch = _texture(8, 8, seed=12)[PAD : PAD + 8, PAD : PAD + 8] + 80.0
+    prev, cur = background.copy(), background.copy()
+    row, col = 4, 6
+    y, x = row * 8, col * 8
+    prev[y : y + 8, x - speed : x - speed + 8] = patch
+    cur[y : y + 8, x : x + 8] = patch
+    return prev, cur, (row, col)
+
+
+def test_rescan_finds_an_object_faster_than_the_candidates() -> None:
+    """A block whose content jumped further than the coarse-to-fine search and the candidate
+    vectors reach keeps the background's vector; searched again around the ego-motion's
+    (here: none), it gets the object's."""
+    prev, cur, (row, col) = _fast_object(speed=9)
+    cfg = CFG.model_copy(update={"levels": 1, "coarse_radius_px": 2})
+    bf = block_flow(prev, cur, cfg)
+    assert abs(bf.u[row, col] - 9.0) > 2.0  # the search missed it
+    zero = np.zeros((*bf.u.shape, 2), np.float32)
+    cell = np.array([row * bf.u.shape[1] + col], np.intp)
+    out = rescan(prev, cur, bf, zero, cell, radius=12, cfg=cfg)
+    assert out.u[row, col] == pytest.approx(9.0, abs=0.3)
+    assert out.v[row, col] == pytest.approx(0.0, abs=0.3)
+    assert out.weight[row, col] > 0.5
+    others = np.ones(bf.u.shape, bool)
+    others[row, col] = False
+    np.testing.assert_array_equal(out.u[others], bf.u[others])
+
+
+def test_rescan_leaves_an_edge_alone() -> None:
+    """A block on a straight edge matches all along it: no distinct minimum, no new vector,
+    however wrong the ego-motion's vector (here 3 px off across the edge)."""
+    prev = np.full((64, 96), 90.0, np.float32)
+    prev[36:, :] = 170.0  # a horizon through block row 4
+    cur = prev.copy()
+    bf = block_flow(prev, cur, CFG)
+    cells = np.arange(bf.u.size, dtype=np.intp)
+    off = np.zeros((*bf.u.shape, 2), np.float32)
+    off[..., 1] = 3.0
+    out = rescan(prev, cur, bf, off, cells, radius=8, cfg=CFG)
+    np.testing.assert_array_equal(out.u, bf.u)
+    np.testing.assert_array_equal(out.v, bf.v)
+    # The same off prediction on a textured frame: every inner block is found again.
+    tex = _texture(64, 96, seed=4)[PAD : PAD + 64, PAD : PAD + 96].copy()
+    out = rescan(tex, tex, block_flow(tex, tex, CFG), off, cells, radius=8, cfg=CFG)
+    assert np.abs(out.v[2:-2, 2:-2]).max() < 0.3
+
+
+def test_rescan_keeps_a_match_near_the_ego_motion() -> None:
+    """Within a pixel of the ego-motion's vector the refinement has looked: no change, even
+    where the rounded prediction matches worse than its neighbour."""
+    prev, cur = _pair(_texture(64, 96, seed=3), 0.6, 0.0, 64, 96)
+    bf = block_flow(prev, cur, CFG)
+    cells = np.arange(bf.u.size, dtype=np.intp)
+    out = rescan(prev, cur, bf, np.zeros((*bf.u.shape, 2), np.float32), cells, radius=8, cfg=CFG)
+    np.testing.assert_array_equal(out.u, bf.u)
+
+
+def test_rescan_radius_zero_is_off() -> None:
+    prev, cur, (row, col) = _fast_object(speed=9)
+    bf = block_flow(prev, cur, CFG)
+    cell = np.array([row * bf.u.shape[1] + col], np.intp)
+    out = rescan(prev, cur, bf, np.zeros((*bf.u.shape, 2), np.float32), cell, radius=0, cfg=CFG)
+    assert out is bf

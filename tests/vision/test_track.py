@@ -128,3 +128,14 @@ def test_growth_comes_from_the_measured_size_not_the_blocks() -> None:
         frames.append((replace(det, size_px=10.0 * 1.02**k),))
     track = _run(frames, cfg)[-1][0]
     assert track.growth_per_frame == pytest.approx(math.log(1.02), rel=0.05)
+
+
+def test_a_tracks_size_is_the_median_of_its_recent_hits() -> None:
+    """One bad extent (an object half hidden, a wing edge-on) does not set the track's size."""
+    sizes = [12.0, 12.5, 3.0, 13.0, 12.0]
+    frames = [
+        (replace(det, size_px=s),) for (det,), s in zip(_moving(len(sizes)), sizes, strict=True)
+    ]
+    out = _run(frames)
+    assert out[-1][0].size_px == pytest.approx(12.0)
+    assert out[2][0].size_px == pytest.approx(12.0)  # median of 12, 12.5, 3
