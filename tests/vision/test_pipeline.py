@@ -140,3 +140,41 @@ def test_a_real_drone_is_detected() -> None:
         cap.release()
     assert counted > 0
     assert hits >= 0.5 * counted
+
+
+def _jump_pair() -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """A still textured scene and a dark textured 32x32 patch that jumps 24 px right: the
+    patch fills block (4, 7) of the current frame (16-px blocks at the default settings)."""
+    scene = _texture(240, 320, seed=3)
+    patch = (_texture(32, 32, seed=4) // 4).astype(np.uint8)
+    prev, cur = scene.copy(), scene.copy()
+    prev[64:96, 112 - 24 : 112 - 24 + 32] = patch
+    cur[64:96, 112:144] = patch
+    return prev, cur, (4, 7)
+
+
+@pytest.mark.parametrize(("radius", "found"), [(16, True), (0, False)])
+def test_the_flow_step_searches_unexplained_blocks_again(radius: int, found: bool) -> None:
+    """With a search too short for the jump (one level, radius 2), the patch's blocks keep the
+    background's vector, but the ego-motion leaves them changed: searched again around it,
+    they get the patch's motion (and the detector can see it); with the rescan off they do not."""
+    cfg = VisionConfig()
+    flow_cfg = cfg.flow.model_copy(
+        update={
+            "levels": 1,
+            "coarse_radius_px": 2,
+            "rescan_radius_px": radius,
+            "rescan_blocks": 64,  # the patch's wake (blocks it left) changed even more
+        }
+    )
+    est = FlowEstimator(cfg.model_copy(update={"flow": flow_cfg}))
+    prev, cur, (row, col) = _jump_pair()
+    est.step(prev, 0, 0.0)
+    field = est.step(cur, 1, 1 / 30)
+    if found:
+        assert field.u_px[row, col] == pytest.approx(24.0, abs=1.0)
+        assert field.weight[row, col] > 0.3
+    else:
+        assert abs(field.u_px[row, col] - 24.0) > 4.0
+    # the background stays still either way
+    assert np.abs(field.u_px[:2, :]).max() < 0.5
