@@ -57,6 +57,8 @@ class ServiceStatus:
     last_frame_s: float | None = None  # t_capture of the newest frame
     latest_frame: Frame | None = None  # newest frame, annotated only when someone asks
     last_decided_capture_s: float | None = None  # t_capture of the newest frame decided on
+    # Commands the vehicle adapter gave up on, oldest first, until the decide stage takes them
+    failed_commands: list[Command] = field(default_factory=list)
 
     def on_frame(self, frame: Frame) -> None:
         """The capture stage has a new frame (the camera is evidently up)."""
@@ -64,6 +66,15 @@ class ServiceStatus:
         self.last_frame_s = frame.t_capture
         self.camera_up = True
         self.camera_reason = ""
+
+    def on_command_failed(self, command: Command) -> None:
+        """The act stage: the adapter gave up on ``command`` (the decision logic must know)."""
+        self.failed_commands.append(command)
+
+    def take_failed_commands(self) -> tuple[Command, ...]:
+        """The decide stage: the failed commands since it last asked."""
+        taken, self.failed_commands = tuple(self.failed_commands), []
+        return taken
 
     def on_decision(self, state: str, t_capture: float, tracks: Sequence[Track] = ()) -> None:
         """The decision stage has decided on the frame captured at ``t_capture``."""

@@ -45,8 +45,10 @@ class Event(enum.StrEnum):
     PERCEPTION_LOST = "perception_lost"
     EGO_MOTION_LOST = "ego_motion_lost"
     MODE_NOT_ALLOWED = "mode_not_allowed"
+    HOLD_FAILED = "hold_failed"
     RETRIGGER_LIMIT = "retrigger_limit"
     RESUME_FAILED = "resume_failed"
+    AVOID_FAILED = "avoid_failed"
     THREAT_STOP = "threat_stop"
     AVOID_TIMEOUT = "avoid_timeout"
     THREAT_AVOID = "threat_avoid"
@@ -85,8 +87,10 @@ EVENTS: Mapping[Event, EventSpec] = MappingProxyType(
         Event.PERCEPTION_LOST: EventSpec(Effect.BLIND, 78, "perception stale"),
         Event.EGO_MOTION_LOST: EventSpec(Effect.BLIND, 77, "ego-motion invalid"),
         Event.MODE_NOT_ALLOWED: EventSpec(Effect.BLOCK_ACT, 70, "mode not allowed"),
+        Event.HOLD_FAILED: EventSpec(Effect.HOLD_FOR_OPERATOR, 63, "hold command failed"),
         Event.RETRIGGER_LIMIT: EventSpec(Effect.HOLD_FOR_OPERATOR, 62, "retrigger limit"),
         Event.RESUME_FAILED: EventSpec(Effect.HOLD_FOR_OPERATOR, 61, "resume not confirmed"),
+        Event.AVOID_FAILED: EventSpec(Effect.HOLD, 53, "sidestep command failed"),
         Event.THREAT_STOP: EventSpec(Effect.HOLD, 52, "threat imminent"),
         Event.AVOID_TIMEOUT: EventSpec(Effect.HOLD, 51, "avoid timeout"),
         Event.THREAT_AVOID: EventSpec(Effect.AVOID, 40, "threat on path"),

@@ -107,6 +107,8 @@ class MachineState:
     pass_by_s: float | None = None
     resume_requested_s: float | None = None
     resume_attempts: int = 0
+    # A sidestep failed in this episode (the adapter gave up on it): hold, never try again.
+    avoid_failed: bool = False
     # Mode requests and the telemetry lag.
     requested_mode: str | None = None
     pending_modes: frozenset[str] = frozenset()  # telemetry may still show these until ...
@@ -199,11 +201,33 @@ def deciding_event(state: State, events: frozenset[Event]) -> Event | None:
     return next((e for e in by_priority(events) if EVENTS[e].effect in rules), None)
 
 
+_FAILURE_EVENTS: Mapping[CommandKind, Event] = MappingProxyType(
+    {
+        CommandKind.VELOCITY_BODY: Event.AVOID_FAILED,
+        CommandKind.VELOCITY_NED: Event.AVOID_FAILED,
+        CommandKind.GOTO: Event.AVOID_FAILED,
+        CommandKind.HOLD: Event.HOLD_FAILED,
+    }
+)
+
+
+def failure_event(kind: CommandKind) -> Event | None:
+    """The event a failed command of ``kind`` raises (the adapter gave up on it): a sidestep
+    that did not happen falls back to a hold, a hold that did not happen to the operator. A
+    failed resume is RESUME_FAILED's (confirmed from telemetry, retried); the rest raise none."""
+    return _FAILURE_EVENTS.get(kind)
+
+
 def detect(
     state: MachineState, inputs: Inputs, now: float, cfg: DecisionConfig
 ) -> frozenset[Event]:
-    """Every event active in this step, those raised through ``inputs.events`` included."""
+    """Every event active in this step, those raised through ``inputs.events`` included.
+
+    A command failure counts only while sidestep holds control: a late report of one, after
+    the vehicle was handed back, must not take it again."""
     found = set(inputs.events)
+    if not state.in_control:
+        found -= set(_FAILURE_EVENTS.values())
     telemetry = inputs.telemetry
     fresh = _fresh(telemetry, now, cfg)
     if telemetry is not None and not (telemetry.armed and telemetry.in_air):
@@ -537,6 +561,8 @@ def _engage_avoid(ctx: _Ctx) -> tuple[MachineState, Commands]:
     cfg = ctx.cfg
     if cfg.action == "hold":
         return _enter_hold(ctx)
+    if ctx.s.avoid_failed:
+        return _enter_hold(ctx, "sidestep failed, holding")
     a = ctx.assessment
     given = a.escape_body if a is not None and a.escape_body is not None else RIGHT
     escape = _escape_within_floor(unit(given) if norm(given) > _LEVEL_EPS else RIGHT, ctx)
@@ -597,6 +623,7 @@ def _enter_hold(ctx: _Ctx, why: str | None = None) -> tuple[MachineState, Comman
         clear_since_s=None,
         resume_requested_s=None,
         resume_attempts=0,
+        avoid_failed=s.avoid_failed or ctx.event is Event.AVOID_FAILED,
     )
     verb = "stop" if ctx.event in (Event.THREAT_STOP, Event.THREAT_AVOID) else "hold"
     return s, (*_hover(ctx), ctx.status(f"sidestep {verb}: {why or _threat_detail(ctx)}"))

@@ -3,7 +3,8 @@
 The command channel never drops. ``Vehicle.execute`` reports every outcome as a result and
 bounds its own waits, so the stage only records and logs: the adapter logs what it sends
 (``command_sent``; the dry run ``would_send``), this stage the outcome (``command_done`` with
-``ok``, ``detail`` and how long it took, or ``command_failed`` as a warning). A velocity
+``ok``, ``detail`` and how long it took, or ``command_failed`` as a warning, which it also hands
+to the decide stage through the status: a sidestep that failed becomes a hold). A velocity
 setpoint that refreshes a running stream is DEBUG: there is one per frame while avoiding.
 """
 
@@ -71,6 +72,7 @@ async def run(
         }
         if not result.ok:
             log.warning("command_failed", **fields)
+            status.on_command_failed(command)
         elif dry_run:
             continue
         elif refresh:

@@ -22,7 +22,7 @@ import structlog
 from service.channels import ChannelClosed, ChannelEmpty, CommandChannel, Heartbeat, LatestChannel
 from service.config import DecisionConfig, ThreatConfig
 from service.decision.geometry import CameraModel
-from service.decision.machine import Inputs, MachineState, step
+from service.decision.machine import Inputs, MachineState, failure_event, step
 from service.decision.threat import Assessment, ThreatMemory, assess
 from service.health import Metrics, ServiceStatus
 from service.messages import Command, Telemetry, Tracks
@@ -100,7 +100,9 @@ async def run(
                     tracks, _for_geometry(telemetry), camera, threat_cfg, memory, path_ned=path
                 )
             now = clock()
-            inputs = Inputs(assessment, telemetry, camera_ok(now))
+            failed = status.take_failed_commands()
+            events = frozenset(e for c in failed if (e := failure_event(c.kind)) is not None)
+            inputs = Inputs(assessment, telemetry, camera_ok(now), events)
             state, commands = step(state, inputs, now, decision_cfg)
             if state.transition is not None:
                 tr = state.transition

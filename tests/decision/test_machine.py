@@ -23,6 +23,7 @@ from service.decision.machine import (
     MachineState,
     State,
     deciding_event,
+    failure_event,
     step,
 )
 from service.decision.threat import Assessment, ThreatLevel, ThreatMemory, assess
@@ -965,3 +966,63 @@ def test_action_hold_never_goes_around() -> None:
     for _ in range(int(2 * cfg.blocked_s * 16)):
         sim.tick(ThreatLevel.CAUTION)
         assert sim.state.state is State.HOLD
+
+
+def test_a_failed_sidestep_falls_back_to_a_hold() -> None:
+    """The adapter gave up on the sidestep's setpoints (offboard refused): still threatened,
+    sidestep stops the stream and holds, instead of flying on towards the object."""
+    sim = reach(State.AVOID)
+    commands = sim.tick(ThreatLevel.AVOID, events={Event.AVOID_FAILED})
+    assert sim.state.state is State.HOLD
+    kinds = _kinds(commands)
+    assert CommandKind.HOLD in kinds
+    assert CommandKind.STOP_SETPOINTS in kinds
+    assert not any(k in kinds for k in (CommandKind.VELOCITY_BODY, CommandKind.VELOCITY_NED))
+    assert sim.state.transition is not None
+    assert sim.state.transition.cause == Event.AVOID_FAILED.value
+
+
+def test_a_failed_hold_is_held_for_the_operator() -> None:
+    """A hold that did not take: hold again and tell the operator (critical), never resume."""
+    sim = reach(State.HOLD)
+    commands = sim.tick(events={Event.HOLD_FAILED})
+    assert sim.state.state is State.OPERATOR_HOLD
+    kinds = _kinds(commands)
+    assert CommandKind.HOLD in kinds
+    status = [c for c in commands if c.kind is CommandKind.STATUSTEXT]
+    assert status
+    assert status[0].args["severity"] == "critical"
+
+
+@pytest.mark.parametrize("event", [Event.AVOID_FAILED, Event.HOLD_FAILED])
+def test_a_command_failure_reported_after_the_hand_back_is_ignored(event: Event) -> None:
+    """Not in control (the failure report came late): monitoring goes on, nothing is sent."""
+    sim = reach(State.MONITOR)
+    commands = sim.tick(events={event})
+    assert sim.state.state is State.MONITOR
+    assert commands == ()
+
+
+def test_failed_commands_raise_their_events() -> None:
+    """The sidestep's commands raise AVOID_FAILED, a hold HOLD_FAILED; the rest none."""
+    assert failure_event(CommandKind.VELOCITY_BODY) is Event.AVOID_FAILED
+    assert failure_event(CommandKind.VELOCITY_NED) is Event.AVOID_FAILED
+    assert failure_event(CommandKind.GOTO) is Event.AVOID_FAILED
+    assert failure_event(CommandKind.HOLD) is Event.HOLD_FAILED
+    for kind in (CommandKind.STATUSTEXT, CommandKind.STOP_SETPOINTS, CommandKind.RESUME_MISSION):
+        assert failure_event(kind) is None
+
+
+def test_after_a_failed_sidestep_the_threat_is_held_for_not_sidestepped_again() -> None:
+    """The same threat (or a blocked path) after the failure: hold, no new setpoints, until the
+    control episode ends; the next episode may sidestep again."""
+    sim = reach(State.AVOID)
+    sim.tick(ThreatLevel.AVOID, events={Event.AVOID_FAILED})
+    assert sim.state.state is State.HOLD
+    for _ in range(10):
+        commands = sim.tick(ThreatLevel.AVOID, ttc_s=0.05)
+        assert sim.state.state is State.HOLD
+        assert CommandKind.VELOCITY_BODY not in _kinds(commands)
+    sim.until(State.MONITOR)  # clear: resume, then monitor
+    sim.tick(ThreatLevel.AVOID, track_id=2)
+    assert sim.state.state is State.AVOID

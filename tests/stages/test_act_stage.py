@@ -78,6 +78,9 @@ async def test_a_failed_command_is_a_warning(deps: Deps) -> None:
     assert failed[0]["log_level"] == "warning"
     assert failed[0]["detail"] == "rejected"
     assert len(vehicle.commands) == 2
+    # ... and handed to the decision logic, once
+    assert deps.status.take_failed_commands() == (Command(CommandKind.HOLD),)
+    assert deps.status.take_failed_commands() == ()
 
 
 async def test_dry_run_logs_would_send_and_sends_nothing(deps: Deps) -> None:

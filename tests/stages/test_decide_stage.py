@@ -126,3 +126,33 @@ async def test_without_telemetry_nothing_is_commanded(deps: Deps) -> None:
     assert commands.statistics().closed
     assert deps.status.state == "idle"
     assert len(deps.status.tracks) == 1
+
+
+async def test_a_failed_sidestep_reported_by_the_act_stage_becomes_a_hold(
+    deps: Deps, logs: list[MutableMapping[str, Any]]
+) -> None:
+    """The act stage notes a setpoint the adapter gave up on; the next step holds (cause
+    avoid_failed) and the threat that stays is held for, not sidestepped again."""
+    clock = Clock()
+    tracks: LatestChannel[Tracks] = LatestChannel("tracks")
+    telemetry: LatestChannel[Telemetry] = LatestChannel("telemetry")
+    commands: CommandChannel[Command] = CommandChannel("commands")
+    async with asyncio.timeout(TIMEOUT_S), asyncio.TaskGroup() as tg:
+        tg.create_task(_decide(deps, clock, tracks, telemetry, commands))
+        for i in range(10):
+            clock.t += 1.0 / FPS
+            telemetry.put(flying(clock.t))
+            if i == 5:  # the sidestep runs (entered at frame 2): its setpoint failed
+                deps.status.on_command_failed(Command(CommandKind.VELOCITY_BODY, {}, "x", 4))
+            tracks.put(looming(i, clock.t))
+            while deps.heartbeat.snapshot()["decide"].frames <= i:  # noqa: ASYNC110 - a poll
+                await asyncio.sleep(0.001)
+        tracks.close()
+    sent = [command async for command in commands]
+    transitions = [
+        (e["old"], e["new"], e["cause"]) for e in logs if e["event"] == "state_transition"
+    ]
+    assert transitions[-1] == ("avoid", "hold", "avoid_failed")
+    after = sent[[c.kind for c in sent].index(CommandKind.HOLD) :]
+    assert CommandKind.VELOCITY_BODY not in [c.kind for c in after]
+    assert deps.status.state == "hold"
