@@ -27,7 +27,7 @@ _REPRESENTATIVE: dict[Effect, Event] = {
     Effect.RELEASED: Event.RESUME_CONFIRMED,
     Effect.BLOCK_RESUME: Event.THREAT_CAUTION,
     Effect.AVOID: Event.THREAT_AVOID,
-    Effect.HOLD: Event.THREAT_STOP,
+    Effect.HOLD: Event.AVOID_TIMEOUT,
     Effect.HOLD_FOR_OPERATOR: Event.RETRIGGER_LIMIT,
     Effect.BLOCK_ACT: Event.MODE_NOT_ALLOWED,
     Effect.BLIND: Event.CAMERA_LOST,

@@ -242,6 +242,10 @@ def detect(
     if since is not None and now - since > cfg.ego_invalid_timeout_s:
         found.add(Event.EGO_MOTION_LOST)
     threat = _threat_event(inputs, now, cfg)
+    if threat is Event.THREAT_STOP and state.state is State.AVOID:
+        # Mid-sidestep the escape is under way: stopping now would throw its speed away and
+        # leave the vehicle where the object is heading. Keep escaping (max_avoid_s bounds it).
+        threat = Event.THREAT_AVOID
     if threat is not None:
         found.add(threat)
     if fresh is not None:

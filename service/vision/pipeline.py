@@ -147,13 +147,14 @@ class FlowEstimator:
         change = _compensated_difference(self._prev, pre.image, ego.matrix, pre.scale)
         blocks = change_per_block(change, bf.u.shape, bf.block_px)
         predicted = _working_prediction(bf, ego.matrix, pre.scale)
-        unexplained = _unexplained(blocks, self._cfg.detect.change_ratio, fc.rescan_blocks)
-        if fc.rescan_radius_px > 0 and unexplained.size:
-            bf = rescan(
-                self._prev, pre.image, bf, predicted, unexplained,
-                radius=fc.rescan_radius_px, cfg=fc,
-            )  # fmt: skip
-            field = _to_field(bf, frame_id, t_capture, (h, w), pre.scale)
+        if fc.rescan_radius_px > 0:
+            unexplained = _unexplained(blocks, self._cfg.detect.change_ratio, fc.rescan_blocks)
+            if unexplained.size:
+                bf = rescan(
+                    self._prev, pre.image, bf, predicted, unexplained,
+                    radius=fc.rescan_radius_px, cfg=fc,
+                )  # fmt: skip
+                field = _to_field(bf, frame_id, t_capture, (h, w), pre.scale)
         self._predicted = predicted if ego.valid else None
         self._prev = pre.image
         self._last = bf

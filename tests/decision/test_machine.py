@@ -177,7 +177,7 @@ REPRESENTATIVE: Mapping[Effect, dict[str, Any]] = {
     Effect.RELEASED: {"events": {Event.RESUME_CONFIRMED}},
     Effect.BLOCK_RESUME: {"level": ThreatLevel.CAUTION},
     Effect.AVOID: {"level": ThreatLevel.AVOID},
-    Effect.HOLD: {"level": ThreatLevel.STOP},
+    Effect.HOLD: {"events": {Event.AVOID_TIMEOUT}},
     Effect.HOLD_FOR_OPERATOR: {"events": {Event.RETRIGGER_LIMIT}},
     Effect.BLOCK_ACT: {"events": {Event.MODE_NOT_ALLOWED}},
     Effect.BLIND: {"camera_ok": False},
@@ -191,7 +191,7 @@ REPRESENTATIVE_EVENT: Mapping[Effect, Event] = {
     Effect.RELEASED: Event.RESUME_CONFIRMED,
     Effect.BLOCK_RESUME: Event.THREAT_CAUTION,
     Effect.AVOID: Event.THREAT_AVOID,
-    Effect.HOLD: Event.THREAT_STOP,
+    Effect.HOLD: Event.AVOID_TIMEOUT,
     Effect.HOLD_FOR_OPERATOR: Event.RETRIGGER_LIMIT,
     Effect.BLOCK_ACT: Event.MODE_NOT_ALLOWED,
     Effect.BLIND: Event.CAMERA_LOST,
@@ -1026,3 +1026,23 @@ def test_after_a_failed_sidestep_the_threat_is_held_for_not_sidestepped_again() 
     sim.until(State.MONITOR)  # clear: resume, then monitor
     sim.tick(ThreatLevel.AVOID, track_id=2)
     assert sim.state.state is State.AVOID
+
+
+def test_an_imminent_threat_mid_sidestep_keeps_the_sidestep_going() -> None:
+    """STOP-level while already escaping: keep escaping (a hold would throw the lateral speed
+    away where the object is heading); the sidestep's time limit still ends it in a hold."""
+    sim = reach(State.AVOID)
+    commands = sim.tick(ThreatLevel.STOP, ttc_s=0.5)
+    assert sim.state.state is State.AVOID
+    assert CommandKind.VELOCITY_BODY in _kinds(commands)
+    assert CommandKind.HOLD not in _kinds(commands)
+    sim.until(State.HOLD, level=ThreatLevel.STOP, ttc_s=0.5)
+    assert sim.state.transition is not None
+    assert sim.state.transition.cause == Event.AVOID_TIMEOUT.value
+
+
+def test_an_imminent_threat_while_monitoring_still_stops() -> None:
+    """Not escaping yet: an imminent threat is a full stop, as before."""
+    sim = reach(State.MONITOR)
+    sim.tick(ThreatLevel.STOP, ttc_s=0.5)
+    assert sim.state.state is State.HOLD
