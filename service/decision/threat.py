@@ -306,14 +306,15 @@ def _miss_sizes(
     """How far (in its own sizes) the object will pass: with relative speed v across and
     along the line of sight at range R, the LOS rate is v_across / R, the time to contact
     R / v_along and the angular size S / R, so LOS rate x TTC / angular size = miss / S,
-    whatever R is. None without a time to contact or a size."""
+    whatever R is. None without a time to contact. A track without a measured size (one
+    recorded before sizes were) is judged by its box."""
+    if ttc_s is None:
+        return None
     size_px = (
         track.size_px
         if track.size_px > 0.0
         else math.sqrt(max(track.bbox_px[2] * track.bbox_px[3], 1))
     )
-    if ttc_s is None or size_px <= 0.0:
-        return None
     angular_size = size_px / camera.fx_px
     return norm(los_rate_ned) * ttc_s / angular_size
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-from collections.abc import Coroutine, MutableMapping
+from collections.abc import Callable, Coroutine, MutableMapping
 from typing import Any
 
 from stagekit import TIMEOUT_S, Deps
@@ -74,24 +74,33 @@ def _decide(
     )
 
 
-async def test_a_looming_threat_sends_avoid_commands_and_logs_transitions(
-    deps: Deps, logs: list[MutableMapping[str, Any]]
-) -> None:
-    """Confirmed threat -> MONITOR -> AVOID: a velocity setpoint and a STATUSTEXT are queued."""
-    clock = Clock()
+async def _looming_flight(
+    deps: Deps, clock: Clock, frames: int, before_frame: Callable[[int], None] = lambda i: None
+) -> list[Command]:
+    """The decide stage over ``frames`` frames of a flying vehicle and a looming threat, each
+    decided before the next; ``before_frame(i)`` runs before frame i is put. The commands."""
     tracks: LatestChannel[Tracks] = LatestChannel("tracks")
     telemetry: LatestChannel[Telemetry] = LatestChannel("telemetry")
     commands: CommandChannel[Command] = CommandChannel("commands")
     async with asyncio.timeout(TIMEOUT_S), asyncio.TaskGroup() as tg:
         tg.create_task(_decide(deps, clock, tracks, telemetry, commands))
-        for i in range(8):
+        for i in range(frames):
             clock.t += 1.0 / FPS
             telemetry.put(flying(clock.t))
+            before_frame(i)
             tracks.put(looming(i, clock.t))
             while deps.heartbeat.snapshot()["decide"].frames <= i:  # noqa: ASYNC110 - a poll
                 await asyncio.sleep(0.001)
         tracks.close()
-    sent = [command async for command in commands]  # closed by the stage as its input closed
+    return [command async for command in commands]  # closed by the stage as its input closed
+
+
+async def test_a_looming_threat_sends_avoid_commands_and_logs_transitions(
+    deps: Deps, logs: list[MutableMapping[str, Any]]
+) -> None:
+    """Confirmed threat -> MONITOR -> AVOID: a velocity setpoint and a STATUSTEXT are queued."""
+    clock = Clock()
+    sent = await _looming_flight(deps, clock, 8)
     kinds = [c.kind for c in sent]
     assert kinds[:2] == [CommandKind.VELOCITY_BODY, CommandKind.STATUSTEXT]
     assert all(k is CommandKind.VELOCITY_BODY for k in kinds[2:])  # one setpoint per frame
@@ -133,22 +142,12 @@ async def test_a_failed_sidestep_reported_by_the_act_stage_becomes_a_hold(
 ) -> None:
     """The act stage notes a setpoint the adapter gave up on; the next step holds (cause
     avoid_failed) and the threat that stays is held for, not sidestepped again."""
-    clock = Clock()
-    tracks: LatestChannel[Tracks] = LatestChannel("tracks")
-    telemetry: LatestChannel[Telemetry] = LatestChannel("telemetry")
-    commands: CommandChannel[Command] = CommandChannel("commands")
-    async with asyncio.timeout(TIMEOUT_S), asyncio.TaskGroup() as tg:
-        tg.create_task(_decide(deps, clock, tracks, telemetry, commands))
-        for i in range(10):
-            clock.t += 1.0 / FPS
-            telemetry.put(flying(clock.t))
-            if i == 5:  # the sidestep runs (entered at frame 2): its setpoint failed
-                deps.status.on_command_failed(Command(CommandKind.VELOCITY_BODY, {}, "x", 4))
-            tracks.put(looming(i, clock.t))
-            while deps.heartbeat.snapshot()["decide"].frames <= i:  # noqa: ASYNC110 - a poll
-                await asyncio.sleep(0.001)
-        tracks.close()
-    sent = [command async for command in commands]
+
+    def fail_the_sidestep(i: int) -> None:
+        if i == 5:  # the sidestep runs (entered at frame 2): its setpoint failed
+            deps.status.on_command_failed(Command(CommandKind.VELOCITY_BODY, {}, "x", 4))
+
+    sent = await _looming_flight(deps, Clock(), 10, fail_the_sidestep)
     transitions = [
         (e["old"], e["new"], e["cause"]) for e in logs if e["event"] == "state_transition"
     ]
