@@ -211,6 +211,9 @@ _FAILURE_EVENTS: Mapping[CommandKind, Event] = MappingProxyType(
 )
 
 
+_FAILURES = frozenset(_FAILURE_EVENTS.values())
+
+
 def failure_event(kind: CommandKind) -> Event | None:
     """The event a failed command of ``kind`` raises (the adapter gave up on it): a sidestep
     that did not happen falls back to a hold, a hold that did not happen to the operator. A
@@ -227,7 +230,7 @@ def detect(
     the vehicle was handed back, must not take it again."""
     found = set(inputs.events)
     if not state.in_control:
-        found -= set(_FAILURE_EVENTS.values())
+        found -= _FAILURES
     telemetry = inputs.telemetry
     fresh = _fresh(telemetry, now, cfg)
     if telemetry is not None and not (telemetry.armed and telemetry.in_air):

@@ -131,19 +131,25 @@ def change_ratio(change: Change, above: float = 0.0) -> F32:
     ratio cannot exceed ``above`` (their peak is below ``above`` times the frame's typical
     change, the least the ratio divides by) are 0: the ring medians cost."""
     peak = change.peak
-    floor = max(float(np.median(peak)), _MIN_CHANGE)
-    return _change_ratio(peak, peak > above * floor)
+    floor = _typical_change(peak)
+    return _change_ratio(peak, peak > above * floor, floor)
 
 
-def _change_ratio(peak: F32, where: NDArray[np.bool_]) -> F32:
+def _typical_change(peak: F32) -> float:
+    """The frame's typical change peak (its median, noise), never below _MIN_CHANGE."""
+    return max(float(np.median(peak)), _MIN_CHANGE)
+
+
+def _change_ratio(peak: F32, where: NDArray[np.bool_], floor: float | None = None) -> F32:
     """At the blocks ``where``, the change peak over what a background block there shows: the
     median over the ring of blocks two away (the local texture: a corrugated wall leaves more
-    behind than sky), but never less than the frame's median (noise). Zero elsewhere."""
+    behind than sky), but never less than ``floor``, the frame's typical change (computed when
+    not given). Zero elsewhere."""
     rows, cols = peak.shape
     r, c = np.nonzero(where)
     pad = cv2.copyMakeBorder(peak, _RING, _RING, _RING, _RING, cv2.BORDER_REFLECT)
     ring = pad[r[:, None] + _RING + _RING_DR[None, :], c[:, None] + _RING + _RING_DC[None, :]]
-    floor = max(float(np.median(peak)), _MIN_CHANGE)
+    floor = _typical_change(peak) if floor is None else floor
     out = np.zeros((rows, cols), np.float32)
     out[r, c] = peak[r, c] / np.maximum(np.median(ring, axis=1), floor)
     return out

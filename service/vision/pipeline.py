@@ -290,11 +290,7 @@ class Perceiver:
         change = None
         if isinstance(flow, CompensatedFlow) and flow.ego is not None:
             ego = flow.ego
-            if flow.change_blocks is not None:
-                change = flow.change_blocks
-            elif flow.change is not None:
-                block = max(round(flow.block_px / flow.change_scale), 1)
-                change = change_per_block(flow.change, flow.weight.shape, block)
+            change = flow.change_blocks
         else:
             ego = self._ego.fit(flow)
         focus = [
