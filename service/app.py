@@ -24,6 +24,7 @@ from collections.abc import Callable, Coroutine, Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
+import cv2
 import structlog
 
 from service import __version__
@@ -175,8 +176,15 @@ def open_default_camera(
             intruders=flight.intruders,
             seed=cfg.synthetic_seed,
             pace=cfg.pace,
+            process=cfg.synthetic_process,
         )
     return open_camera(cfg, on_event=on_event)
+
+
+def set_opencv_threads(threads: int) -> None:
+    """OpenCV's worker threads for the process: ``threads``, or its default (one per core) for 0
+    (OpenCV's own 0 would mean "none": a negative number restores its default)."""
+    cv2.setNumThreads(threads if threads > 0 else -1)
 
 
 def build_vehicle(cfg: VehicleConfig, *, dry_run: bool) -> Vehicle:
@@ -289,6 +297,7 @@ class App:
         """
         self._loop = asyncio.get_running_loop()
         cfg = self.cfg
+        set_opencv_threads(cfg.vision.threads)
         log.info(
             "starting",
             version=__version__,

@@ -132,6 +132,10 @@ class TrackConfig(_Section):
 
 
 class VisionConfig(_Section):
+    # OpenCV worker threads (0: OpenCV's default, one per core). At 640x480 on a companion
+    # computer's few cores, one thread costs least: a pool's hand-offs and spinning cost more
+    # CPU than the small images' parallelism saves.
+    threads: int = Field(1, ge=0, le=64)
     prefilter: PrefilterConfig = PrefilterConfig()
     flow: FlowConfig = FlowConfig()
     egomotion: EgoMotionConfig = EgoMotionConfig()
@@ -165,6 +169,9 @@ class CameraConfig(_Section):
     synthetic_seed: int = Field(0, ge=0)  # source "synthetic": the rendered world's seed
     # Source "synthetic": a scripted intruder crosses ahead every this many seconds (0: none).
     synthetic_intruder_every_s: float = Field(20.0, ge=0.0)
+    # Source "synthetic": render in a child process, as a real camera works outside the service
+    # (False: in the service's own process, sharing its interpreter and cores' GIL).
+    synthetic_process: bool = True
 
     @model_validator(mode="after")
     def _intrinsics_all_or_none(self) -> CameraConfig:
@@ -224,6 +231,12 @@ class DecisionConfig(_Section):
     allowed_modes: tuple[str, ...] = ("MISSION", "HOLD", "POSCTL", "OFFBOARD")
     action: Literal["avoid", "hold", "reroute"] = "avoid"
     max_speed_m_s: float = Field(5.0, gt=0.0, le=15.0)
+    # The sidestep's vertical part (at most 0.6 of max_speed_m_s; 0: level): up, or down from an
+    # object above. Vertical acceleration is limited apart from the horizontal one that braking
+    # uses up, and vertical speed is low: diagonal beats both level and straight up or down.
+    vertical_m_s: float = Field(3.0, ge=0.0, le=15.0)
+    # A sidestep climbs at most this far above where sidestep took the vehicle in an episode.
+    max_climb_m: float = Field(10.0, ge=0.0)
     max_avoid_s: float = Field(6.0, gt=0.0)
     min_avoid_s: float = Field(2.0, ge=0.0)  # a sidestep lasts at least this (0: until clear)
     clear_s: float = Field(2.0, gt=0.0)  # T_clear: path clear this long before resuming

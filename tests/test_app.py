@@ -21,7 +21,14 @@ import numpy as np
 import pytest
 from structlog.testing import capture_logs
 
-from service.app import EX_SOFTWARE, App, CameraEvents, ScriptedFlight, TelemetryView
+from service.app import (
+    EX_SOFTWARE,
+    App,
+    CameraEvents,
+    ScriptedFlight,
+    TelemetryView,
+    set_opencv_threads,
+)
 from service.camera.sources import FrameSource, ReconnectingSource
 from service.camera.synthetic import SyntheticSource
 from service.config import CameraConfig, Config, config_from_mapping
@@ -464,6 +471,8 @@ async def test_a_signal_stops_the_process_cleanly_within_5_s(sig: signal.Signals
                 session.get(listening["url"] + "/healthz") as response,
             ):
                 assert response.status == 200
+        # the synthetic camera's render process (and multiprocessing's resource tracker)
+        children = _children(proc.pid)
         proc.send_signal(sig)
         async with asyncio.timeout(5.0):  # the shutdown bound, the one timed assertion
             stopped = await read_event(proc.stdout, "stopped")
@@ -475,6 +484,55 @@ async def test_a_signal_stops_the_process_cleanly_within_5_s(sig: signal.Signals
     assert code == 0
     assert stopped["exit_code"] == 0
     assert stopped["reason"] == sig.name
+    assert children
+    for _ in range(250):  # nothing left behind: they end on the closed pipes, within 5 s
+        if not any(_running(pid) for pid in children):
+            break
+        await asyncio.sleep(0.02)
+    assert not any(_running(pid) for pid in children)
+
+
+def _children(pid: int) -> list[int]:
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def _running(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+async def test_the_service_runs_opencv_with_the_configured_threads(world: World) -> None:
+    """App.run applies vision.threads to the process before its stages start."""
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(1)
+        app = App(config(vision={"threads": 2}), camera=synthetic(world), handle_signals=False)
+        async with running(app) as svc:
+            await svc.until_ready()
+            assert cv2.getNumThreads() == 2
+            assert await svc.stop() == 0
+    finally:
+        cv2.setNumThreads(before)
+
+
+def test_opencv_threads_follow_the_configuration() -> None:
+    """vision.threads sets OpenCV's pool; 0 restores OpenCV's own default."""
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(-1)
+        default = cv2.getNumThreads()
+        set_opencv_threads(1)
+        assert cv2.getNumThreads() == 1
+        set_opencv_threads(0)
+        assert cv2.getNumThreads() == default
+    finally:
+        cv2.setNumThreads(before)
 
 
 async def test_run_with_a_bad_vehicle_url_exits_78(capsys: pytest.CaptureFixture[str]) -> None:

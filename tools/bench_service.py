@@ -14,10 +14,11 @@ core; vehicle "none") in this process, in two phases of ``--seconds`` each, afte
 Measured over the window only (not start-up):
 - ``latency_ms``: now - frame.t_capture when the decide stage has decided on the frame (t_capture
   is stamped at grab), p50/p99/max over every decided frame.
-- ``cpu_percent``: process CPU time (getrusage, all threads) / wall time, in percent of ONE core.
-  It includes the synthetic camera's rendering, which a real camera does not cost; that share
-  (``camera_cpu_percent``, the reading thread's CPU time) and the rest (``service_cpu_percent``,
-  the /healthz client thread's own CPU also taken out) are reported beside it.
+- ``cpu_percent``: CPU time / wall time, in percent of ONE core: the process (getrusage, all
+  threads) and the synthetic camera's render process (/proc), which stands in for a camera's
+  own hardware (``camera.synthetic_process``). That camera's share (``camera_cpu_percent``: the
+  render process and the reading thread) and the rest (``service_cpu_percent``, the /healthz
+  client thread's own CPU also taken out) are reported beside it. The target is the service's.
 - ``rss_mb``: peak resident set size of the phase's process (getrusage ru_maxrss; each phase
   runs in a fresh interpreter). ``camera_rss_mb`` is what opening the camera and its first read
   added (the synthetic world's textures, or the replayed frames), ``service_rss_mb`` the rest.
@@ -50,7 +51,6 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 
 from service.app import App, CameraEvents, ScriptedFlight, TelemetryView, open_default_camera
@@ -102,6 +102,15 @@ class MeteredSource:
         self.fps = getattr(inner, "fps", None)
         self._rss_before_mb = rss_before_open_mb
         self.rss_mb: float | None = None  # what opening and the first read added (textures)
+
+    def child_cpu_s(self) -> float:
+        """The CPU time of the camera's render process, if it has one (not in getrusage)."""
+        renderer = getattr(self.inner, "renderer", None)
+        return renderer.cpu_s() if renderer is not None else 0.0
+
+    def camera_cpu_s(self) -> float:
+        """The camera's CPU time: its reads in the reading thread and its render process."""
+        return self.cpu_s + self.child_cpu_s()
 
     def read(self) -> Frame | None:
         t0 = time.thread_time()
@@ -248,8 +257,8 @@ def _counters(
     beats = app.heartbeat.snapshot()
     return _Counters(
         wall_s=time.perf_counter(),
-        cpu_s=_cpu_s(),
-        camera_cpu_s=source.cpu_s,
+        cpu_s=_cpu_s() + source.child_cpu_s(),
+        camera_cpu_s=source.camera_cpu_s(),
         client_cpu_s=client.cpu_s,
         captured=beats["capture"].frames,
         decided=beats["decide"].frames,
@@ -335,15 +344,16 @@ async def run_phase(name: str, cfg: Config, seconds: float) -> dict[str, Any]:
     p99 = latency["p99"]
     result["meets"] = {
         "latency_p99_ms": p99 is not None and p99 <= TARGETS["latency_p99_ms"],
-        "cpu_percent": result["cpu_percent"] <= TARGETS["cpu_percent"],
+        "service_cpu_percent": result["service_cpu_percent"] <= TARGETS["cpu_percent"],
         "rss_mb": result["rss_mb"] <= TARGETS["rss_mb"],
     }
     return result
 
 
-def bench_config(width: int, height: int, fps: float) -> Config:
+def bench_config(width: int, height: int, fps: float, threads: int | None = None) -> Config:
     return config_from_mapping(
         {
+            **({"vision": {"threads": threads}} if threads is not None else {}),
             "camera": {"source": "synthetic", "width": width, "height": height, "fps": fps},
             "vehicle": {"url": "none"},
             "health": {"port": 0},
@@ -406,7 +416,7 @@ def _report(result: dict[str, Any]) -> str:
     lines = [
         f"sidestep service benchmark: {c['width']}x{c['height']} @ {c['fps']:g} fps, vehicle "
         f"none, {c['seconds_per_phase']:g} s per phase, OpenCV threads "
-        f"{c['cv_threads'] if c['cv_threads'] is not None else 'default'}, "
+        f"{c['cv_threads'] if c['cv_threads'] is not None else 'as configured'}, "
         f"{c['cpu_count']} cores, load average at start {c['load_avg_start']}",
     ]
     for phase in result["phases"].values():
@@ -445,7 +455,8 @@ def _parser() -> argparse.ArgumentParser:
         "--cv-threads",
         type=int,
         default=None,
-        help="cv2.setNumThreads for the run (default: OpenCV's own choice, as the service runs)",
+        help="the service's vision.threads (OpenCV threads; 0: OpenCV's default) for the run "
+        "(default: the configuration's, as the service runs)",
     )
     p.add_argument("--phase", choices=PHASES, help=argparse.SUPPRESS)  # internal: one child
     return p
@@ -457,10 +468,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("bench_service: --seconds must be > 0", file=sys.stderr)
         return 2
     if args.phase is not None:
-        if args.cv_threads is not None:
-            cv2.setNumThreads(args.cv_threads)
         configure_logging(LoggingConfig(level="warning"), stream=sys.stderr)
-        cfg = bench_config(args.width, args.height, args.fps)
+        cfg = bench_config(args.width, args.height, args.fps, args.cv_threads)
         print(json.dumps(asyncio.run(run_phase(args.phase, cfg, args.seconds))))
         return 0
     result = bench(args)

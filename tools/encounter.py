@@ -139,7 +139,9 @@ def _print_summary(summary: dict[str, Any], out: TextIO) -> None:
         file=out,
     )
     print(
-        f"intruder confirmed as a threat {summary['threat_detected_rate']:.0%}; "
+        f"intruder confirmed as a threat {summary['threat_detected_rate']:.0%} "
+        f"(median range: tracked {summary['tracked_range_m_median']} m, "
+        f"threat {summary['threat_range_m_median']} m); "
         f"false-alarm takeovers {summary['false_alarm_takeovers']}; "
         f"decision latency max {summary['decision_latency_frames_max']} frames, "
         f"median {summary['decision_latency_s_median']} s; "

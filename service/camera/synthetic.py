@@ -4,23 +4,43 @@ It makes a closed loop possible without a camera: the pose comes from telemetry 
 simulated vehicle), the intruders from an encounter, and the renderer is ``service.sim.scene``
 (imported here, not at package import, because building its world textures takes a moment and
 the real service never needs them).
+
+With ``process=True`` the rendering runs in a child process (`RenderProcess`), as a real camera's
+work runs in its sensor and driver: the service's interpreter, its GIL and its OpenCV threads
+are then the service's alone, and what the service costs is measured without the camera's cost.
 """
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+import signal
 import time
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
+from multiprocessing.connection import Connection
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
 from service.config import CameraConfig
+from service.errors import SourceError
 from service.messages import Frame
 
 if TYPE_CHECKING:
-    from service.sim.scene import Appearance, CameraPose, Intrinsics, Intruder, ObjectTruth, World
+    from service.sim.scene import (
+        Appearance,
+        CameraPose,
+        Intrinsics,
+        Intruder,
+        ObjectTruth,
+        RenderedFrame,
+        World,
+    )
 
 _REANCHOR_S = 1.0  # this far behind schedule, restart the schedule instead of bursting
+_RENDER_TIMEOUT_S = 30.0  # a frame (or the child's start-up) taking longer: the renderer is stuck
+_CLOSE_TIMEOUT_S = 5.0  # for the child to end after the pipe closes
+_CLK_TCK = float(os.sysconf("SC_CLK_TCK"))  # /proc/<pid>/stat's time unit
 
 
 def intrinsics_for(cfg: CameraConfig) -> Intrinsics:
@@ -32,13 +52,121 @@ def intrinsics_for(cfg: CameraConfig) -> Intrinsics:
     return Intrinsics.from_hfov(cfg.width, cfg.height, cfg.hfov_deg)
 
 
+class RenderProcess:
+    """``World.render`` in a child process (spawned: no state shared with the service).
+
+    The world is sent once, at start; each ``render`` sends the pose and the intruders and waits
+    for the frame. The child draws the sensor noise from its own Generator seeded with ``seed``,
+    so a process renders exactly what ``world.render(..., np.random.default_rng(seed))`` does in
+    sequence. It ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group, systemd's
+    stop the whole cgroup: the service decides when its camera stops) and ends when the pipe
+    closes, whatever ended the service. A render that fails or times out ends the child: the
+    renderer is then broken, and every later ``render`` raises (a late reply would otherwise
+    answer the next request).
+    """
+
+    def __init__(self, world: World, seed: int, *, timeout_s: float = _RENDER_TIMEOUT_S) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self.timeout_s = timeout_s
+        self._process = ctx.Process(
+            target=_render_loop,
+            args=(child, world, seed),
+            name="sidestep-synthetic-camera",
+            daemon=True,
+        )
+        self._process.start()
+        child.close()
+        self._broken: str | None = None
+        self._cpu_s = 0.0
+
+    @property
+    def pid(self) -> int | None:
+        return self._process.pid
+
+    def render(
+        self,
+        intr: Intrinsics,
+        pose: CameraPose,
+        intruders: Sequence[Intruder],
+        appearance: Appearance,
+    ) -> RenderedFrame:
+        """The frame; SourceError when the child has ended, failed, or did not answer in time."""
+        if self._broken is not None:
+            raise SourceError(f"synthetic camera: {self._broken}")
+        try:
+            self._conn.send((intr, pose, tuple(intruders), appearance))
+            if not self._conn.poll(self.timeout_s):
+                self._process.kill()  # stuck: its reply must never come
+                self._break(f"the renderer gave no frame within {self.timeout_s:g} s")
+            status, payload = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            self._process.join(_CLOSE_TIMEOUT_S)
+            self._break(f"the renderer process ended (exit code {self._process.exitcode})", exc)
+        if status != "ok":
+            self._break(f"rendering failed: {payload}")
+        frame: RenderedFrame = payload
+        return frame
+
+    def _break(self, why: str, cause: BaseException | None = None) -> NoReturn:
+        self._broken = why
+        self.close()
+        raise SourceError(f"synthetic camera: {why}") from cause
+
+    def cpu_s(self) -> float:
+        """The child's CPU time so far (user + system), seconds; once it has gone, the last
+        reading (so differences never go negative)."""
+        if self._process.is_alive():
+            try:
+                with open(f"/proc/{self._process.pid}/stat", encoding="ascii") as stat:
+                    fields = stat.read().rsplit(")", 1)[1].split()
+                self._cpu_s = (int(fields[11]) + int(fields[12])) / _CLK_TCK  # utime, stime
+            except (OSError, IndexError, ValueError):
+                pass
+        return self._cpu_s
+
+    def close(self) -> None:
+        """End the child (idempotent): the pipe closes, it returns; a stuck one is killed (it
+        ignores SIGTERM)."""
+        self._conn.close()
+        self._process.join(_CLOSE_TIMEOUT_S)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(_CLOSE_TIMEOUT_S)
+
+
+def _render_loop(conn: Connection, world: World, seed: int) -> None:
+    """The child: render each request until the pipe closes."""
+    import cv2  # noqa: PLC0415 - the child's own imports
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    cv2.setNumThreads(1)  # one core for the camera, the other for the service
+    rng = np.random.default_rng(seed)
+    while True:
+        try:
+            request: Any = conn.recv()
+        except (EOFError, OSError):
+            return
+        intr, pose, intruders, appearance = request
+        try:
+            reply: tuple[str, Any] = ("ok", world.render(intr, pose, intruders, appearance, rng))
+        except Exception as exc:  # reported to the parent, which raises it
+            reply = ("error", f"{type(exc).__name__}: {exc}")
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+
+
 class SyntheticSource:
     """Renders ``cfg.width x cfg.height`` frames at ``cfg.fps`` from ``pose()`` and intruders.
 
     ``pose()`` gives the camera pose now (mounting included); ``intruders(t_s)`` the objects at
     ``t_s`` seconds since the first frame: wall time when paced, ``frame_id / fps`` when not
     (offline runs then replay identically). ``last_truth`` holds the ground truth of the frame
-    ``read`` returned last, for evaluation. Same interface as the OpenCV sources.
+    ``read`` returned last, for evaluation. ``process``: render in a `RenderProcess` (the same
+    frames). Same interface as the OpenCV sources.
     """
 
     def __init__(
@@ -51,6 +179,7 @@ class SyntheticSource:
         appearance: Appearance | None = None,
         world: World | None = None,
         pace: bool = True,
+        process: bool = False,
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
@@ -63,6 +192,7 @@ class SyntheticSource:
         self._world = world if world is not None else World(seed)
         self._appearance = appearance if appearance is not None else Appearance()
         self._rng = np.random.default_rng(seed)
+        self.renderer = RenderProcess(self._world, seed) if process else None
         self._pace = pace
         self._clock = clock
         self._sleep = sleep
@@ -88,9 +218,14 @@ class SyntheticSource:
         else:
             t_capture = now
             t_s = self._next_id / self._fps
-        rendered = self._world.render(
-            self._intr, self._pose(), self._intruders(t_s), self._appearance, self._rng
-        )
+        if self.renderer is not None:
+            rendered = self.renderer.render(
+                self._intr, self._pose(), self._intruders(t_s), self._appearance
+            )
+        else:
+            rendered = self._world.render(
+                self._intr, self._pose(), self._intruders(t_s), self._appearance, self._rng
+            )
         self.last_truth = rendered.objects
         frame = Frame(self._next_id, t_capture, True, rendered.image, "synthetic")
         self._next_id += 1
@@ -98,7 +233,12 @@ class SyntheticSource:
 
     def close(self) -> None:
         self._closed = True
+        if self.renderer is not None:
+            self.renderer.close()
 
     def describe(self) -> str:
         mode = "paced" if self._pace else "unpaced"
-        return f"synthetic {self._intr.width}x{self._intr.height} @ {self._fps:g} fps ({mode})"
+        where = ", rendered in a child process" if self.renderer is not None else ""
+        return (
+            f"synthetic {self._intr.width}x{self._intr.height} @ {self._fps:g} fps ({mode}{where})"
+        )

@@ -91,8 +91,10 @@ EVENTS: Mapping[Event, EventSpec] = MappingProxyType(
         Event.RETRIGGER_LIMIT: EventSpec(Effect.HOLD_FOR_OPERATOR, 62, "retrigger limit"),
         Event.RESUME_FAILED: EventSpec(Effect.HOLD_FOR_OPERATOR, 61, "resume not confirmed"),
         Event.AVOID_FAILED: EventSpec(Effect.HOLD, 53, "sidestep command failed"),
-        Event.THREAT_STOP: EventSpec(Effect.HOLD, 52, "threat imminent"),
         Event.AVOID_TIMEOUT: EventSpec(Effect.HOLD, 51, "avoid timeout"),
+        # Imminent: the configured avoidance at once (action "avoid": the sidestep; a hold
+        # does not take the vehicle off a collision course) or, for "hold" and "reroute", a hold.
+        Event.THREAT_STOP: EventSpec(Effect.AVOID, 41, "threat imminent"),
         Event.THREAT_AVOID: EventSpec(Effect.AVOID, 40, "threat on path"),
         Event.PATH_BLOCKED: EventSpec(Effect.AVOID, 39, "path blocked"),
         Event.THREAT_CAUTION: EventSpec(Effect.BLOCK_RESUME, 30, "object near path"),

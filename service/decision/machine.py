@@ -26,7 +26,7 @@ from typing import Any
 
 from service.config import DecisionConfig
 from service.decision.events import EDGE_EVENTS, EVENTS, Effect, Event, by_priority
-from service.decision.geometry import RIGHT, Vec3, body_to_ned, norm, scale, unit
+from service.decision.geometry import RIGHT, Vec3, add, body_to_ned, norm, scale, unit
 from service.decision.threat import Assessment, ThreatLevel
 from service.messages import Command, CommandKind, Telemetry
 
@@ -39,6 +39,8 @@ _FLOOR_APPROACH_S = 1.0  # descend towards min_altitude_m no faster than reachin
 _MAX_REMEMBERED_TRACKS = 16  # engagement counts kept per flight
 _EARTH_RADIUS_M = 6_378_137.0  # WGS-84 equatorial; flat-earth offsets of tens of metres
 _LEVEL_EPS = 1e-6
+_VERTICAL_ESCAPE = 0.38  # an escape this far (about 22 deg) up or down is vertical already
+_MAX_VERTICAL_SHARE = 0.6  # of the sidestep's speed, the vertical part's at most (37 deg)
 
 
 class State(enum.StrEnum):
@@ -109,6 +111,10 @@ class MachineState:
     resume_attempts: int = 0
     # A sidestep failed in this episode (the adapter gave up on it): hold, never try again.
     avoid_failed: bool = False
+    # A sidestep ran out its max_avoid_s in this episode: the threat stays; hold, not again.
+    avoid_timed_out: bool = False
+    # The highest a sidestep climbs in this episode (altitude above home, m): set on takeover.
+    climb_ceiling_m: float | None = None
     # Mode requests and the telemetry lag.
     requested_mode: str | None = None
     pending_modes: frozenset[str] = frozenset()  # telemetry may still show these until ...
@@ -245,10 +251,6 @@ def detect(
     if since is not None and now - since > cfg.ego_invalid_timeout_s:
         found.add(Event.EGO_MOTION_LOST)
     threat = _threat_event(inputs, now, cfg)
-    if threat is Event.THREAT_STOP and state.state is State.AVOID:
-        # Mid-sidestep the escape is under way: stopping now would throw its speed away and
-        # leave the vehicle where the object is heading. Keep escaping (max_avoid_s bounds it).
-        threat = Event.THREAT_AVOID
     if threat is not None:
         found.add(threat)
     if fresh is not None:
@@ -360,11 +362,10 @@ def _would_engage(threat: Event | None, state: State, cfg: DecisionConfig) -> bo
     """Whether this threat would make sidestep take the vehicle or enter AVOID again."""
     if state in (State.IDLE, State.MONITOR):
         return threat in (Event.THREAT_AVOID, Event.THREAT_STOP)
-    return (
-        threat is Event.THREAT_AVOID
-        and state in (State.HOLD, State.RESUME)
-        and cfg.action != "hold"
-    )
+    if state not in (State.HOLD, State.RESUME) or cfg.action == "hold":
+        return False
+    # An imminent threat re-engages only the sidestep; a reroute holds for it (`_engage_avoid`).
+    return threat is Event.THREAT_AVOID or (threat is Event.THREAT_STOP and cfg.action == "avoid")
 
 
 def _is_engagement(event: Event | None, old: State, new: State) -> bool:
@@ -412,13 +413,15 @@ def _take_control(ctx: _Ctx) -> MachineState:
     s = ctx.s
     if s.in_control:
         return s
-    mode = ctx.telemetry.flight_mode if ctx.telemetry is not None else None
+    tel = ctx.telemetry
+    mode = tel.flight_mode if tel is not None else None
     a = ctx.assessment
     return replace(
         s,
         took_from_mode=mode,
         mission_interrupted=mode == MISSION,
         path_ned=a.path_ned if a is not None else None,
+        climb_ceiling_m=tel.altitude_rel_m + ctx.cfg.max_climb_m if tel is not None else None,
     )
 
 
@@ -447,11 +450,34 @@ def _threat_detail(ctx: _Ctx) -> str:
 
 def _direction_words(v: Vec3) -> str:
     words = []
-    if abs(v[1]) >= 0.38:  # about 22 degrees
+    if abs(v[1]) >= _VERTICAL_ESCAPE:  # about 22 degrees
         words.append("right" if v[1] > 0 else "left")
-    if abs(v[2]) >= 0.38:
+    if abs(v[2]) >= _VERTICAL_ESCAPE:
         words.append("down" if v[2] > 0 else "up")
     return "+".join(words) if words else ("back" if v[0] < 0 else "ahead")
+
+
+def sidestep_direction(away: Vec3, cfg: DecisionConfig) -> Vec3:
+    """The velocity sidestep's direction: across the path away from the object, with a vertical
+    part of ``cfg.vertical_m_s`` (at most _MAX_VERTICAL_SHARE of max_speed_m_s) down when the
+    object is above the path (``away`` points down at all), else up. An object straight above
+    or below is passed to the right.
+
+    PX4 (and the simulated vehicle) limit horizontal and vertical acceleration apart, and
+    vertical speed much lower than horizontal: a sidestep that brakes the forward speed spends
+    the horizontal budget on braking, while the vertical part gets its own, and a pure climb or
+    descent is slow. Against a head-on object first rated 16 m off, the sidestep across at 4
+    m/s and up at 3 passes it at 4.95 m, a level one at 5 m/s at 3.72 m; against one coming
+    down at us, across and down passes at 6.0 m where straight down passes at 2.4
+    (``tools.escape_model``, the simulated vehicle's kinematics)."""
+    level = (away[0], away[1], 0.0)
+    across = unit(level) if norm(level) > _LEVEL_EPS else RIGHT
+    vertical = min(cfg.vertical_m_s, _MAX_VERTICAL_SHARE * cfg.max_speed_m_s)
+    if vertical <= 0.0:
+        return across
+    speed_across = math.sqrt(max(cfg.max_speed_m_s**2 - vertical**2, 0.0))
+    down = vertical if away[2] > 0.0 else -vertical
+    return unit(add(scale(across, speed_across), (0.0, 0.0, down)))
 
 
 def _escape_within_floor(escape: Vec3, ctx: _Ctx) -> Vec3:
@@ -466,13 +492,19 @@ def _escape_within_floor(escape: Vec3, ctx: _Ctx) -> Vec3:
     return unit(level) if norm(level) > _LEVEL_EPS else RIGHT
 
 
-def _velocity(ctx: _Ctx, escape: Vec3) -> Command:
-    """The sidestep setpoint: at most max_speed_m_s, never descending below min_altitude_m."""
+def _velocity(ctx: _Ctx, escape: Vec3, state: MachineState | None = None) -> Command:
+    """The sidestep setpoint: at most max_speed_m_s, never descending below min_altitude_m nor
+    climbing above the episode's ceiling (max_climb_m over where sidestep took control), of
+    ``state`` (default: the step's state before it)."""
     forward, right, down = scale(escape, ctx.cfg.max_speed_m_s)
+    tel = ctx.telemetry
     if down > 0.0:
-        tel = ctx.telemetry
         room_m = tel.altitude_rel_m - ctx.cfg.min_altitude_m if tel is not None else 0.0
         down = min(down, max(0.0, room_m) / _FLOOR_APPROACH_S)
+    elif down < 0.0:
+        ceiling = (state or ctx.s).climb_ceiling_m
+        room_m = ceiling - tel.altitude_rel_m if tel is not None and ceiling is not None else 0.0
+        down = -min(-down, max(0.0, room_m) / _FLOOR_APPROACH_S)
     return ctx.command(
         CommandKind.VELOCITY_BODY,
         forward_m_s=forward,
@@ -570,9 +602,17 @@ def _engage_avoid(ctx: _Ctx) -> tuple[MachineState, Commands]:
         return _enter_hold(ctx)
     if ctx.s.avoid_failed:
         return _enter_hold(ctx, "sidestep failed, holding")
+    if ctx.s.avoid_timed_out and ctx.event is not Event.PATH_BLOCKED:
+        # The threat outlasted a whole sidestep: another would only climb and drift further
+        # (a going-around is bounded by the re-trigger limit instead).
+        return _enter_hold(ctx, "sidestep timed out, holding")
+    if ctx.event is Event.THREAT_STOP and cfg.action == "reroute":
+        return _enter_hold(ctx)  # a GOTO is too slow for a contact this close
     a = ctx.assessment
     given = a.escape_body if a is not None and a.escape_body is not None else RIGHT
-    escape = _escape_within_floor(unit(given) if norm(given) > _LEVEL_EPS else RIGHT, ctx)
+    away = unit(given) if norm(given) > _LEVEL_EPS else RIGHT
+    shaped = sidestep_direction(away, cfg) if cfg.action == "avoid" else away  # GOTO: as is
+    escape = _escape_within_floor(shaped, ctx)
     detail = f"{_threat_detail(ctx)}, go {_direction_words(escape)}"
     if cfg.action == "reroute":
         goto = _reroute(ctx, escape)
@@ -583,7 +623,7 @@ def _engage_avoid(ctx: _Ctx) -> tuple[MachineState, Commands]:
         text = f"sidestep reroute: {detail}"
     else:
         s = _request_mode(_take_control(ctx), OFFBOARD, ctx)
-        first = _velocity(ctx, escape)
+        first = _velocity(ctx, escape, s)
         text = f"sidestep avoid: {detail}"
     s = replace(
         s,
@@ -631,6 +671,7 @@ def _enter_hold(ctx: _Ctx, why: str | None = None) -> tuple[MachineState, Comman
         resume_requested_s=None,
         resume_attempts=0,
         avoid_failed=s.avoid_failed or ctx.event is Event.AVOID_FAILED,
+        avoid_timed_out=s.avoid_timed_out or ctx.event is Event.AVOID_TIMEOUT,
     )
     verb = "stop" if ctx.event in (Event.THREAT_STOP, Event.THREAT_AVOID) else "hold"
     return s, (*_hover(ctx), ctx.status(f"sidestep {verb}: {why or _threat_detail(ctx)}"))

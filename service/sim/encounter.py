@@ -26,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import bisect
 import contextlib
+import functools
 import itertools
 import math
 import socket
@@ -954,28 +955,36 @@ def decision_latency(verdicts: Sequence[FrameVerdict], log: Sequence[Any]) -> di
     return out
 
 
+def _range_at(verdict: FrameVerdict | None, samples: Sequence[Sample]) -> float | None:
+    """The intruder's range (m) at the last sample up to ``verdict``'s capture, if any."""
+    if verdict is None:
+        return None
+    before = [s for s in samples if s.t_mono_s <= verdict.t_capture and s.intruder_ned_m]
+    if not before:
+        return None
+    last = before[-1]
+    assert last.intruder_ned_m is not None
+    return round(math.dist(last.vehicle_ned_m, last.intruder_ned_m), 1)
+
+
 def detection_summary(
     verdicts: Sequence[FrameVerdict],
     states: Sequence[dict[str, Any]],
     log: Sequence[Any],
     samples: Sequence[Sample],
 ) -> dict[str, Any]:
-    """How the pipeline saw the intruder: whether and at what range a threat on it was first
-    confirmed, and how many takeovers false alarms started."""
+    """How the pipeline saw the intruder: whether and at what range a confirmed track on it was
+    first assessed and a threat on it first rated AVOID or worse, and how many takeovers false
+    alarms started."""
     hit = next((v for v in verdicts if v.level >= 2 and v.on_intruder), None)
     seen = next((v for v in verdicts if v.on_intruder), None)
     out: dict[str, Any] = {
         "intruder_tracked": seen is not None,
         "intruder_threat": hit is not None,
-        "threat_range_m": None,
+        "tracked_range_m": _range_at(seen, samples),
+        "threat_range_m": _range_at(hit, samples),
         "false_alarm_takeovers": 0,
     }
-    if hit is not None:
-        before = [s for s in samples if s.t_mono_s <= hit.t_capture and s.intruder_ned_m]
-        if before:
-            last = before[-1]
-            assert last.intruder_ned_m is not None
-            out["threat_range_m"] = round(math.dist(last.vehicle_ned_m, last.intruder_ned_m), 1)
     by_frame = {v.frame_id: v for v in verdicts}
     takeovers = false_alarms = agreed = 0
     for st in states:
@@ -1115,6 +1124,10 @@ def summarize(results: Sequence[EncounterResult]) -> dict[str, Any]:
     def rate(k: int) -> float:
         return round(k / n, 4) if n else 0.0
 
+    def median_range(key: str) -> float | None:
+        ranges = [r.detection[key] for r in results if r.detection.get(key) is not None]
+        return _r(float(np.median(ranges)) if ranges else None, 1)
+
     by_geometry: dict[str, dict[str, Any]] = {}
     for g in GEOMETRIES:
         rs = [r for r in results if r.spec.geometry == g]
@@ -1140,6 +1153,8 @@ def summarize(results: Sequence[EncounterResult]) -> dict[str, Any]:
         "threat_detected_rate": rate(
             sum(bool(r.detection.get("intruder_threat")) for r in results)
         ),
+        "tracked_range_m_median": median_range("tracked_range_m"),
+        "threat_range_m_median": median_range("threat_range_m"),
         "false_alarm_takeovers": sum(
             int(r.detection.get("false_alarm_takeovers", 0)) for r in results
         ),
@@ -1262,16 +1277,21 @@ class _Run:
             )
             start_ned = await self._take_off(mav, view)
             self.scene = scene = EncounterScene(spec, view, start_ned, run_cfg.camera)
-            self.source = source = RecordingSource(
-                SyntheticSource(
+            # In a thread: a render process starts a Python and takes the world's textures.
+            camera = await asyncio.to_thread(
+                functools.partial(
+                    SyntheticSource,
                     run_cfg.camera,
                     pose=scene.pose,
                     intruders=scene.intruders,
                     seed=(spec.seed * 7919 + spec.index) & 0x7FFFFFFF,
                     world=self.world,
                     pace=True,
+                    process=run_cfg.camera.synthetic_process,
                 )
             )
+            stack.push_async_callback(asyncio.to_thread, camera.close)  # twice is harmless
+            self.source = source = RecordingSource(camera)
             self.connected = _Connected(self.vehicle)
             app = App(
                 run_cfg,

@@ -13,6 +13,7 @@ import structlog
 
 from service.camera.sources import FrameSource
 from service.channels import Heartbeat, LatestChannel
+from service.errors import SourceError
 from service.health import Metrics, ServiceStatus
 from service.messages import Frame
 from service.recorder import FlightRecorder
@@ -41,13 +42,20 @@ async def run(
 ) -> None:
     """Read frames until ``stop`` is set or the source ends; then close ``frames_out``.
 
-    The source is closed here once its last read has returned. A cancelled stage leaves it
-    open: a read may still be running in the worker thread, and closing an OpenCV capture
-    under a running read is not safe (a cancelled stage means the process is exiting anyway).
+    The source is closed here once its last read has returned, also when that read raised (a
+    SourceError once ``stop`` is set ends the stage quietly: a camera may go down with the
+    shutdown). A cancelled stage leaves it open: a read may still be running in the worker
+    thread, and closing an OpenCV capture under a running read is not safe (a cancelled stage
+    means the process is exiting anyway).
     """
     try:
         while not stop.is_set():
-            frame = await asyncio.to_thread(_read, source, recorder)
+            try:
+                frame = await asyncio.to_thread(_read, source, recorder)
+            except SourceError:
+                if stop.is_set():
+                    break  # the camera went down with the shutdown: no fault
+                raise
             if stop.is_set():
                 break  # intake has stopped: a frame read meanwhile goes nowhere
             if frame is None:
@@ -57,6 +65,11 @@ async def run(
             status.on_frame(frame)
             metrics.frame_captured()
             heartbeat.beat(STAGE)
+    except Exception:
+        # The read raised, so it has returned: closing is safe, and frees the camera (or the
+        # synthetic camera's render process) now rather than at the interpreter's exit.
+        await asyncio.to_thread(source.close)
+        raise
     finally:
         frames_out.close()
     await asyncio.to_thread(source.close)

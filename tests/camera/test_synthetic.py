@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 from collections.abc import Sequence
 
 import numpy as np
@@ -10,6 +12,7 @@ import pytest
 from service.camera.sources import FrameSource
 from service.camera.synthetic import SyntheticSource, intrinsics_for
 from service.config import CameraConfig
+from service.errors import SourceError
 from service.sim.scene import CameraPose, Intruder, World
 
 CFG = CameraConfig(width=96, height=72, fps=25.0)
@@ -88,3 +91,94 @@ def test_intrinsics_from_config() -> None:
     explicit = CameraConfig(width=96, height=72, fx=100.0, fy=100.0, cx=47.5, cy=35.5)
     assert intrinsics_for(explicit).fx == 100.0
     assert intrinsics_for(CFG).cx == pytest.approx(47.5)
+
+
+def test_a_render_process_renders_the_same_frames(world: World) -> None:
+    """Rendered in a child process, the frames and their truth are the in-process ones, frame
+    for frame (the child's noise comes from the same seed); closing ends the child."""
+    sources = [
+        SyntheticSource(
+            CFG,
+            pose=lambda: POSE,
+            intruders=Encounter(),
+            world=world,
+            seed=5,
+            pace=False,
+            process=process,
+        )
+        for process in (False, True)
+    ]
+    local, remote = sources
+    assert remote.renderer is not None
+    assert "child process" in remote.describe()
+    try:
+        for _ in range(3):
+            a, b = local.read(), remote.read()
+            assert a is not None
+            assert b is not None
+            assert np.array_equal(a.image, b.image)
+            assert local.last_truth == remote.last_truth
+            assert len(remote.last_truth) == 1
+        assert remote.renderer.cpu_s() > 0.0  # the child did the work
+    finally:
+        remote.close()
+    assert remote.renderer.pid is not None
+    assert not _alive(remote.renderer.pid)
+
+
+def _rendered_apart(world: World) -> SyntheticSource:
+    """An unpaced synthetic camera of ``world`` rendering in a child process."""
+    return SyntheticSource(
+        CFG, pose=lambda: POSE, intruders=Encounter(), world=world, pace=False, process=True
+    )
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize(
+    ("sig", "survives"), [(signal.SIGKILL, False), (signal.SIGTERM, True)], ids=["KILL", "TERM"]
+)
+def test_a_signal_to_the_render_process(world: World, sig: signal.Signals, survives: bool) -> None:
+    """Killed (a crash): the next read fails naming the synthetic camera, without hanging.
+    SIGTERM (systemd's stop reaches the whole cgroup): the child lives on, since the service
+    ends it by closing the pipe, so a shutdown is not mistaken for a failed camera."""
+    source = _rendered_apart(world)
+    assert source.renderer is not None
+    assert source.renderer.pid is not None
+    try:
+        assert source.read() is not None
+        os.kill(source.renderer.pid, sig)
+        if survives:
+            assert source.read() is not None
+        else:
+            with pytest.raises(SourceError, match="synthetic camera: the renderer process ended"):
+                source.read()
+    finally:
+        source.close()
+    assert not _alive(source.renderer.pid)
+
+
+def test_a_render_that_times_out_breaks_the_renderer(world: World) -> None:
+    """No answer in time: the read fails, the child is ended, and every later read fails too
+    (a late reply must never answer the next request)."""
+    source = _rendered_apart(world)
+    renderer = source.renderer
+    assert renderer is not None
+    assert renderer.pid is not None
+    try:
+        assert source.read() is not None
+        os.kill(renderer.pid, signal.SIGSTOP)  # stuck
+        renderer.timeout_s = 0.2  # a short deadline for the test
+        with pytest.raises(SourceError, match=r"no frame within 0\.2 s"):
+            source.read()
+        with pytest.raises(SourceError, match=r"no frame within 0\.2 s"):
+            source.read()
+    finally:
+        source.close()
+    assert not _alive(renderer.pid)

@@ -280,10 +280,19 @@ def test_first_confirmed_threat_commands_in_the_same_step() -> None:
     assert _kinds(commands)[0] is CommandKind.VELOCITY_BODY
 
 
-def test_first_stop_threat_holds_in_the_same_step() -> None:
-    """The step that first sees a STOP threat already commands HOLD."""
-    sim = reach(State.MONITOR)
-    assert CommandKind.HOLD in _kinds(sim.tick(ThreatLevel.STOP))
+@pytest.mark.parametrize(
+    ("action", "first"),
+    [
+        ("avoid", CommandKind.VELOCITY_BODY),
+        ("hold", CommandKind.HOLD),
+        ("reroute", CommandKind.HOLD),
+    ],
+)
+def test_first_stop_threat_acts_in_the_same_step(action: str, first: CommandKind) -> None:
+    """The step that first sees a STOP threat already acts: the sidestep when sidestepping is
+    the action (a stop leaves the vehicle on the collision course), else a hold."""
+    sim = reach(State.MONITOR, DecisionConfig(action=action))
+    assert first in _kinds(sim.tick(ThreatLevel.STOP))
 
 
 def test_avoid_sends_a_setpoint_every_step() -> None:
@@ -499,10 +508,10 @@ def test_no_downward_escape_below_min_altitude() -> None:
 
 
 def test_downward_escape_allowed_high_above_the_floor() -> None:
-    """With room below, an object above the path is escaped downwards."""
+    """With room below, an object above the path is escaped downwards (and across)."""
     sim = reach(State.MONITOR)
     (v, _) = sim.tick(ThreatLevel.AVOID, escape=(0.0, 0.0, 1.0), alt_m=100.0)
-    assert v.args["down_m_s"] == pytest.approx(CFG.max_speed_m_s)
+    assert v.args["down_m_s"] == pytest.approx(CFG.vertical_m_s)
 
 
 def test_descent_stops_at_the_floor() -> None:
@@ -511,6 +520,71 @@ def test_descent_stops_at_the_floor() -> None:
     sim.tick(ThreatLevel.AVOID, escape=(0.0, 0.0, 1.0), alt_m=100.0)
     (v,) = sim.tick(ThreatLevel.AVOID, alt_m=CFG.min_altitude_m)
     assert v.args["down_m_s"] <= 0.0
+
+
+def test_a_level_sidestep_climbs() -> None:
+    """An object level with the path: across at sqrt(max^2 - vertical^2), up at vertical_m_s,
+    the speed within max_speed_m_s; the ground station is told which way."""
+    sim = reach(State.MONITOR)
+    v, text = sim.tick(ThreatLevel.AVOID)
+    across = math.sqrt(CFG.max_speed_m_s**2 - CFG.vertical_m_s**2)
+    assert v.args["right_m_s"] == pytest.approx(across)
+    assert v.args["down_m_s"] == pytest.approx(-CFG.vertical_m_s)
+    assert v.args["forward_m_s"] == pytest.approx(0.0)
+    assert math.hypot(v.args["right_m_s"], v.args["down_m_s"]) == pytest.approx(CFG.max_speed_m_s)
+    assert "right+up" in text.args["text"]
+    (again,) = sim.tick(ThreatLevel.AVOID)  # the latched escape keeps climbing
+    assert again.args["down_m_s"] == pytest.approx(-CFG.vertical_m_s)
+
+
+@pytest.mark.parametrize(
+    ("away", "right", "down"),
+    [
+        ((0.0, 0.3, -0.954), 4.0, -3.0),  # below the path: across and up, not straight up
+        ((0.0, 0.95, 0.31), 4.0, 3.0),  # a little above: across and down, never up at it
+        ((0.0, 0.0, 1.0), 4.0, 3.0),  # straight above: to the right, and down
+        ((0.0, -1.0, 0.0), -4.0, -3.0),  # level, right of the path: left and up
+    ],
+)
+def test_the_sidestep_is_across_with_a_vertical_part(away: Vec3, right: float, down: float) -> None:
+    """Mostly across the path, away from the object; the vertical part down from an object
+    above, else up (high above the floor and far below the climb ceiling)."""
+    sim = reach(State.MONITOR)
+    v, _ = sim.tick(ThreatLevel.AVOID, escape=away, alt_m=100.0)
+    got = (v.args["forward_m_s"], v.args["right_m_s"], v.args["down_m_s"])
+    assert got == pytest.approx((0.0, right, down))
+
+
+def test_vertical_m_s_zero_keeps_the_sidestep_level() -> None:
+    """vertical_m_s = 0: straight across at max_speed_m_s, even from an object above."""
+    sim = reach(State.MONITOR, DecisionConfig(vertical_m_s=0.0))
+    v, _ = sim.tick(ThreatLevel.AVOID, escape=(0.0, 0.6, 0.8), alt_m=100.0)
+    got = (v.args["forward_m_s"], v.args["right_m_s"], v.args["down_m_s"])
+    assert got == pytest.approx((0.0, CFG.max_speed_m_s, 0.0))
+
+
+@pytest.mark.parametrize("max_speed", [2.0, 3.0, 5.0, 15.0])
+def test_the_vertical_part_never_takes_over_the_sidestep(max_speed: float) -> None:
+    """Whatever the speed bound, the vertical part is at most 0.6 of it: the sidestep stays
+    across."""
+    cfg = DecisionConfig(max_speed_m_s=max_speed, vertical_m_s=15.0)
+    sim = reach(State.MONITOR, cfg)
+    v, _ = sim.tick(ThreatLevel.AVOID)
+    assert -v.args["down_m_s"] == pytest.approx(0.6 * max_speed)
+    assert v.args["right_m_s"] == pytest.approx(0.8 * max_speed)
+
+
+def test_the_climb_stops_at_max_climb_m_above_the_takeover() -> None:
+    """Climbing at the ceiling (max_climb_m over the altitude sidestep took the vehicle at), the
+    sidestep goes on level; below it, it climbs no faster than reaching it in a second."""
+    sim = reach(State.MONITOR)
+    v, _ = sim.tick(ThreatLevel.AVOID, alt_m=20.0)
+    assert v.args["down_m_s"] == pytest.approx(-CFG.vertical_m_s)
+    (near,) = sim.tick(ThreatLevel.AVOID, alt_m=20.0 + CFG.max_climb_m - 1.0)
+    assert near.args["down_m_s"] == pytest.approx(-1.0)
+    (at,) = sim.tick(ThreatLevel.AVOID, alt_m=20.0 + CFG.max_climb_m)
+    assert at.args["down_m_s"] == pytest.approx(0.0)
+    assert at.args["right_m_s"] == pytest.approx(v.args["right_m_s"])
 
 
 def test_retriggers_are_limited_per_track() -> None:
@@ -620,7 +694,7 @@ def test_commands_carry_frame_time_and_reason() -> None:
 
 def test_transition_is_recorded_with_its_cause() -> None:
     """A step that changes state says from what, to what and why; a step that stays says None."""
-    sim = reach(State.MONITOR)
+    sim = reach(State.MONITOR, DecisionConfig(action="hold"))
     sim.tick(ThreatLevel.STOP)
     t = sim.state.transition
     assert t is not None
@@ -710,6 +784,8 @@ _configs = st.sampled_from(
         DecisionConfig(action="hold"),
         DecisionConfig(action="reroute"),
         DecisionConfig(max_retriggers=0, rtl_on_operator_hold_s=1.0, clear_s=0.5),
+        DecisionConfig(max_speed_m_s=2.0),  # slower than the vertical part's default
+        DecisionConfig(max_speed_m_s=8.0, vertical_m_s=0.0),
     )
 )
 _settings = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -751,13 +827,15 @@ def test_never_resume_while_a_threat_is_present(
 def test_every_velocity_command_is_within_bounds(
     cfg: DecisionConfig, flight: list[dict[str, Any]], data: st.DataObject
 ) -> None:
-    """Setpoints never exceed max_speed_m_s and never descend at or below the altitude floor."""
+    """Setpoints never exceed max_speed_m_s, never descend at or below the altitude floor, and
+    always go across at least 0.8 of their speed (the vertical part never takes over)."""
     sim = _start(cfg, data)
     for tick in flight:
         for c in _fly(sim, tick):
             if c.kind is CommandKind.VELOCITY_BODY:
                 v = (c.args["forward_m_s"], c.args["right_m_s"], c.args["down_m_s"])
                 assert norm(v) <= cfg.max_speed_m_s + 1e-9
+                assert math.hypot(v[0], v[1]) >= 0.8 * norm(v) - 1e-9
                 if tick["alt_m"] <= cfg.min_altitude_m:
                     assert c.args["down_m_s"] <= 0.0
                 assert c.args["yawspeed_deg_s"] == 0.0
@@ -900,7 +978,7 @@ def test_sidestep_runs_until_the_threats_predicted_contact() -> None:
 def test_hold_waits_out_the_predicted_contact_before_resuming() -> None:
     """A stop with a contact further off than clear_s hovers until that contact has passed and
     the path has been clear for clear_s: a close object that left the view has not passed yet."""
-    sim = Sim()
+    sim = Sim(DecisionConfig(action="hold"))
     sim.tick()
     ttc_s = CFG.clear_s + 2.0
     sim.tick(ThreatLevel.STOP, ttc_s=ttc_s)
@@ -1039,10 +1117,28 @@ def test_an_imminent_threat_mid_sidestep_keeps_the_sidestep_going() -> None:
     sim.until(State.HOLD, level=ThreatLevel.STOP, ttc_s=0.5)
     assert sim.state.transition is not None
     assert sim.state.transition.cause == Event.AVOID_TIMEOUT.value
+    # The threat outlasted the sidestep: no second one (it would climb and drift on).
+    for _ in range(100):
+        kinds = _kinds(sim.tick(ThreatLevel.STOP, ttc_s=0.5))
+        assert sim.state.state is State.HOLD
+        assert CommandKind.VELOCITY_BODY not in kinds
 
 
-def test_an_imminent_threat_while_monitoring_still_stops() -> None:
-    """Not escaping yet: an imminent threat is a full stop, as before."""
-    sim = reach(State.MONITOR)
+@pytest.mark.parametrize("state", [State.MONITOR, State.HOLD])
+def test_an_imminent_threat_is_sidestepped_when_sidestepping_is_the_action(state: State) -> None:
+    """Monitoring or hovering, an imminent threat starts the sidestep: hovering in its way is
+    what a collision course needs, not what it avoids. The log still says it was imminent."""
+    sim = reach(state)
+    commands = sim.tick(ThreatLevel.STOP, ttc_s=0.5)
+    assert sim.state.state is State.AVOID
+    assert sim.state.transition is not None
+    assert sim.state.transition.cause == Event.THREAT_STOP.value
+    assert CommandKind.VELOCITY_BODY in _kinds(commands)
+
+
+def test_an_imminent_threat_while_monitoring_stops_a_reroute() -> None:
+    """With the reroute as the action (a GOTO is too slow for a contact this close), an
+    imminent threat is a full stop."""
+    sim = reach(State.MONITOR, DecisionConfig(action="reroute"))
     sim.tick(ThreatLevel.STOP, ttc_s=0.5)
     assert sim.state.state is State.HOLD

@@ -20,6 +20,7 @@ from service.sim.encounter import (
     closest_approach,
     command_violations,
     decision_latency,
+    detection_summary,
     make_encounter,
     min_separation,
     run_encounter,
@@ -269,6 +270,24 @@ def test_decision_latency_counts_frames_from_the_first_confirmed_threat() -> Non
 def test_no_confirmed_threat_no_latency() -> None:
     """Without an AVOID/STOP frame there is no latency to measure."""
     assert decision_latency([FrameVerdict(1, 0.1, 1, 2, False)], []) is None
+
+
+def test_detection_ranges_are_taken_when_the_intruder_was_first_tracked_and_threatening() -> None:
+    """The range at the first frame whose worst track lies on the intruder, and at the first
+    that also rates it AVOID or worse (from the last sample up to that capture)."""
+    samples = [_sample(t, (5.0 * t, 0.0, -15.0), (40.0, 0.0, -15.0)) for t in (0.0, 1.0, 2.0)]
+    verdicts = [
+        FrameVerdict(1, 0.5, 2, 7, False),  # a false alarm first: not the intruder
+        FrameVerdict(2, 1.2, 1, 3, True),  # tracked: sample at t=1, range 35 m
+        FrameVerdict(3, 2.1, 2, 3, True),  # threat: sample at t=2, range 30 m
+    ]
+    out = detection_summary(verdicts, [], [], samples)
+    assert out["intruder_tracked"] is True
+    assert out["tracked_range_m"] == pytest.approx(35.0)
+    assert out["threat_range_m"] == pytest.approx(30.0)
+    none = detection_summary([FrameVerdict(1, 0.5, 1, 7, False)], [], [], samples)
+    assert none["tracked_range_m"] is None
+    assert none["threat_range_m"] is None
 
 
 def test_camera_pose_matches_the_decision_cores_camera_model() -> None:
