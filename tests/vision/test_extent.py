@@ -109,3 +109,21 @@ def test_an_object_at_the_frame_edge_keeps_the_blocks() -> None:
     out = refine_extent(det, image, BLOCK, CFG)
     assert out.bbox_px == det.bbox_px
     assert out.size_px == pytest.approx(16.0)
+
+
+@pytest.mark.parametrize("dark", [True, False])
+def test_an_object_on_the_horizon_gets_its_own_size(dark: bool) -> None:
+    """Bright sky above, darker textured ground below, the object sitting on the edge between
+    them (at our own altitude, as one on a collision course is): the ring's median reads that as
+    texture, the top-hat (what a closing or an opening leaves) still measures the object."""
+    rng = np.random.default_rng(5)
+    image = np.zeros((240, 320))
+    image[:120] = 190.0 + rng.normal(0.0, 2.0, (120, 320))
+    image[120:] = 110.0 + rng.normal(0.0, 6.0, (120, 320))
+    w, h = 12, 4
+    image[116:120, 150:162] = 40.0 if dark else 250.0  # on the horizon, above the edge
+    det = _detection(_blocks_around(150, 116, 161, 119))
+    out = refine_extent(det, image.astype(np.uint8), BLOCK, CFG)
+    assert out.size_px == pytest.approx(math.sqrt(w * h), rel=0.25)
+    assert out.center_px[0] == pytest.approx(155.5, abs=1.0)
+    assert out.center_px[1] == pytest.approx(117.5, abs=1.0)
