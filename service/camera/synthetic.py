@@ -13,6 +13,7 @@ are then the service's alone, and what the service costs is measured without the
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.util
 import os
 import signal
 import time
@@ -77,6 +78,10 @@ class RenderProcess:
         )
         self._process.start()
         child.close()
+        # At the interpreter's exit, before multiprocessing terminates (SIGTERM: ignored) and
+        # joins its daemonic children: an unclosed renderer must see its pipe close, or the
+        # join would wait for ever.
+        multiprocessing.util.Finalize(self, self._conn.close, exitpriority=10)
         self._broken: str | None = None
         self._cpu_s = 0.0
 

@@ -41,6 +41,9 @@ _EARTH_RADIUS_M = 6_378_137.0  # WGS-84 equatorial; flat-earth offsets of tens o
 _LEVEL_EPS = 1e-6
 _VERTICAL_ESCAPE = 0.38  # an escape this far (about 22 deg) up or down is vertical already
 _MAX_VERTICAL_SHARE = 0.6  # of the sidestep's speed, the vertical part's at most (37 deg)
+# The away direction this far down (10 deg: an object clearly above the path) makes the
+# sidestep's vertical part downward; about level, it climbs (faster than a multicopter sinks).
+_DOWN_FROM_ABOVE = math.sin(math.radians(10.0))
 
 
 class State(enum.StrEnum):
@@ -111,8 +114,6 @@ class MachineState:
     resume_attempts: int = 0
     # A sidestep failed in this episode (the adapter gave up on it): hold, never try again.
     avoid_failed: bool = False
-    # A sidestep ran out its max_avoid_s in this episode: the threat stays; hold, not again.
-    avoid_timed_out: bool = False
     # The highest a sidestep climbs in this episode (altitude above home, m): set on takeover.
     climb_ceiling_m: float | None = None
     # Mode requests and the telemetry lag.
@@ -460,8 +461,8 @@ def _direction_words(v: Vec3) -> str:
 def sidestep_direction(away: Vec3, cfg: DecisionConfig) -> Vec3:
     """The velocity sidestep's direction: across the path away from the object, with a vertical
     part of ``cfg.vertical_m_s`` (at most _MAX_VERTICAL_SHARE of max_speed_m_s) down when the
-    object is above the path (``away`` points down at all), else up. An object straight above
-    or below is passed to the right.
+    object is clearly above the path (``away`` points 10 deg or more down), else up. An object
+    straight above or below is passed to the right.
 
     PX4 (and the simulated vehicle) limit horizontal and vertical acceleration apart, and
     vertical speed much lower than horizontal: a sidestep that brakes the forward speed spends
@@ -476,7 +477,7 @@ def sidestep_direction(away: Vec3, cfg: DecisionConfig) -> Vec3:
     if vertical <= 0.0:
         return across
     speed_across = math.sqrt(max(cfg.max_speed_m_s**2 - vertical**2, 0.0))
-    down = vertical if away[2] > 0.0 else -vertical
+    down = vertical if away[2] >= _DOWN_FROM_ABOVE else -vertical
     return unit(add(scale(across, speed_across), (0.0, 0.0, down)))
 
 
@@ -502,9 +503,12 @@ def _velocity(ctx: _Ctx, escape: Vec3, state: MachineState | None = None) -> Com
         room_m = tel.altitude_rel_m - ctx.cfg.min_altitude_m if tel is not None else 0.0
         down = min(down, max(0.0, room_m) / _FLOOR_APPROACH_S)
     elif down < 0.0:
-        ceiling = (state or ctx.s).climb_ceiling_m
-        room_m = ceiling - tel.altitude_rel_m if tel is not None and ceiling is not None else 0.0
+        room_m = _climb_room_m(ctx, state or ctx.s)
         down = -min(-down, max(0.0, room_m) / _FLOOR_APPROACH_S)
+    across = math.hypot(forward, right)
+    if across > _LEVEL_EPS:  # what the vertical part gave up goes across (within the bound)
+        k = math.sqrt(max(ctx.cfg.max_speed_m_s**2 - down**2, 0.0)) / across
+        forward, right = forward * k, right * k
     return ctx.command(
         CommandKind.VELOCITY_BODY,
         forward_m_s=forward,
@@ -514,14 +518,23 @@ def _velocity(ctx: _Ctx, escape: Vec3, state: MachineState | None = None) -> Com
     )
 
 
-def _reroute(ctx: _Ctx, escape: Vec3) -> Command | None:
-    """GOTO the point reroute_offset_m along the escape; None without a global position."""
+def _climb_room_m(ctx: _Ctx, state: MachineState) -> float:
+    """How far the vehicle may still climb in this episode (0 without telemetry or ceiling)."""
+    tel, ceiling = ctx.telemetry, state.climb_ceiling_m
+    return ceiling - tel.altitude_rel_m if tel is not None and ceiling is not None else 0.0
+
+
+def _reroute(ctx: _Ctx, escape: Vec3, state: MachineState) -> Command | None:
+    """GOTO the point reroute_offset_m along the escape, within the floor and the episode's
+    climb ceiling; None without a global position."""
     tel = ctx.telemetry
     if tel is None or tel.position_lat_lon_alt is None:
         return None
     north, east, down = scale(body_to_ned(escape, tel.attitude_deg), ctx.cfg.reroute_offset_m)
     if down > 0.0:
         down = min(down, max(0.0, tel.altitude_rel_m - ctx.cfg.min_altitude_m))
+    elif down < 0.0:
+        down = -min(-down, max(0.0, _climb_room_m(ctx, state)))
     lat_deg, lon_deg, alt_amsl_m = tel.position_lat_lon_alt
     return ctx.command(
         CommandKind.GOTO,
@@ -602,10 +615,6 @@ def _engage_avoid(ctx: _Ctx) -> tuple[MachineState, Commands]:
         return _enter_hold(ctx)
     if ctx.s.avoid_failed:
         return _enter_hold(ctx, "sidestep failed, holding")
-    if ctx.s.avoid_timed_out and ctx.event is not Event.PATH_BLOCKED:
-        # The threat outlasted a whole sidestep: another would only climb and drift further
-        # (a going-around is bounded by the re-trigger limit instead).
-        return _enter_hold(ctx, "sidestep timed out, holding")
     if ctx.event is Event.THREAT_STOP and cfg.action == "reroute":
         return _enter_hold(ctx)  # a GOTO is too slow for a contact this close
     a = ctx.assessment
@@ -615,10 +624,11 @@ def _engage_avoid(ctx: _Ctx) -> tuple[MachineState, Commands]:
     escape = _escape_within_floor(shaped, ctx)
     detail = f"{_threat_detail(ctx)}, go {_direction_words(escape)}"
     if cfg.action == "reroute":
-        goto = _reroute(ctx, escape)
+        taken = _take_control(ctx)
+        goto = _reroute(ctx, escape, taken)
         if goto is None:
             return _enter_hold(ctx, "no position to reroute")
-        s = _request_mode(_take_control(ctx), HOLD_MODE, ctx)
+        s = _request_mode(taken, HOLD_MODE, ctx)
         first = goto
         text = f"sidestep reroute: {detail}"
     else:
@@ -671,7 +681,6 @@ def _enter_hold(ctx: _Ctx, why: str | None = None) -> tuple[MachineState, Comman
         resume_requested_s=None,
         resume_attempts=0,
         avoid_failed=s.avoid_failed or ctx.event is Event.AVOID_FAILED,
-        avoid_timed_out=s.avoid_timed_out or ctx.event is Event.AVOID_TIMEOUT,
     )
     verb = "stop" if ctx.event in (Event.THREAT_STOP, Event.THREAT_AVOID) else "hold"
     return s, (*_hover(ctx), ctx.status(f"sidestep {verb}: {why or _threat_detail(ctx)}"))

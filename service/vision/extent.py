@@ -9,9 +9,11 @@ background around it. The background is the median of a ring of pixels around th
 spread their median absolute deviation; object pixels differ from it by more than
 ``extent_k_spread`` spreads and at least ``extent_min_contrast`` grey levels. The size is the
 square root of the object's area counted with partial pixels (a pixel at half the object's
-contrast is half covered), the centre that area's centroid. Over a textured background, or when
-the object overflows the window, nothing reliable comes out: the detection keeps its blocks.
-Pure.
+contrast is half covered), the centre that area's centroid. Where the ring straddles the
+horizon (bright sky above, darker ground below) the ring's median fails; the background is then
+what a closing (a dark object) or an opening (a bright one) by a square larger than the
+detection leaves, and the object is the top-hat. Over a textured background, or when the object
+overflows the window, nothing reliable comes out: the detection keeps its blocks. Pure.
 """
 
 from __future__ import annotations

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +19,7 @@ from service.errors import SourceError
 from service.sim.scene import CameraPose, Intruder, World
 
 CFG = CameraConfig(width=96, height=72, fps=25.0)
+REPO = Path(__file__).resolve().parents[2]
 POSE = CameraPose((0.0, 0.0, -30.0), 0.0, 0.0, 0.0)
 
 
@@ -182,3 +186,30 @@ def test_a_render_that_times_out_breaks_the_renderer(world: World) -> None:
     finally:
         source.close()
     assert not _alive(renderer.pid)
+
+
+def test_an_unclosed_render_process_does_not_hold_up_the_exit(tmp_path: Path) -> None:
+    """A renderer nobody closed (a stage cancelled mid-read, a reference cycle) still lets the
+    interpreter exit: its pipe closes before multiprocessing joins its children."""
+    script = tmp_path / "leave_it_open.py"
+    script.write_text(
+        "from service.camera.synthetic import SyntheticSource\n"
+        "from service.config import CameraConfig\n"
+        "from service.sim.scene import CameraPose, World\n"
+        "if __name__ == '__main__':\n"
+        "    pose = CameraPose((0.0, 0.0, -30.0), 0.0, 0.0, 0.0)\n"
+        "    source = SyntheticSource(CameraConfig(width=96, height=72), pose=lambda: pose,\n"
+        "        intruders=lambda t: [], world=World(1), pace=False, process=True)\n"
+        "    assert source.read() is not None\n"
+        "    kept = [source]\n"
+        "    kept.append(kept)  # a cycle: nothing closes it before the exit\n"
+    )
+    done = subprocess.run(
+        [sys.executable, str(script)],
+        check=False,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr

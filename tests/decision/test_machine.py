@@ -531,7 +531,6 @@ def test_a_level_sidestep_climbs() -> None:
     assert v.args["right_m_s"] == pytest.approx(across)
     assert v.args["down_m_s"] == pytest.approx(-CFG.vertical_m_s)
     assert v.args["forward_m_s"] == pytest.approx(0.0)
-    assert math.hypot(v.args["right_m_s"], v.args["down_m_s"]) == pytest.approx(CFG.max_speed_m_s)
     assert "right+up" in text.args["text"]
     (again,) = sim.tick(ThreatLevel.AVOID)  # the latched escape keeps climbing
     assert again.args["down_m_s"] == pytest.approx(-CFG.vertical_m_s)
@@ -541,7 +540,8 @@ def test_a_level_sidestep_climbs() -> None:
     ("away", "right", "down"),
     [
         ((0.0, 0.3, -0.954), 4.0, -3.0),  # below the path: across and up, not straight up
-        ((0.0, 0.95, 0.31), 4.0, 3.0),  # a little above: across and down, never up at it
+        ((0.0, 0.95, 0.31), 4.0, 3.0),  # above: across and down, never up at it
+        ((0.0, 0.99, 0.1), 4.0, -3.0),  # within 10 deg of level: climbs (it sinks slowly)
         ((0.0, 0.0, 1.0), 4.0, 3.0),  # straight above: to the right, and down
         ((0.0, -1.0, 0.0), -4.0, -3.0),  # level, right of the path: left and up
     ],
@@ -576,15 +576,25 @@ def test_the_vertical_part_never_takes_over_the_sidestep(max_speed: float) -> No
 
 def test_the_climb_stops_at_max_climb_m_above_the_takeover() -> None:
     """Climbing at the ceiling (max_climb_m over the altitude sidestep took the vehicle at), the
-    sidestep goes on level; below it, it climbs no faster than reaching it in a second."""
+    sidestep goes on level at full speed; below it, it climbs no faster than reaching it in a
+    second, and what the climb gives up goes across."""
     sim = reach(State.MONITOR)
     v, _ = sim.tick(ThreatLevel.AVOID, alt_m=20.0)
     assert v.args["down_m_s"] == pytest.approx(-CFG.vertical_m_s)
     (near,) = sim.tick(ThreatLevel.AVOID, alt_m=20.0 + CFG.max_climb_m - 1.0)
     assert near.args["down_m_s"] == pytest.approx(-1.0)
+    assert near.args["right_m_s"] == pytest.approx(math.sqrt(CFG.max_speed_m_s**2 - 1.0))
     (at,) = sim.tick(ThreatLevel.AVOID, alt_m=20.0 + CFG.max_climb_m)
     assert at.args["down_m_s"] == pytest.approx(0.0)
-    assert at.args["right_m_s"] == pytest.approx(v.args["right_m_s"])
+    assert at.args["right_m_s"] == pytest.approx(CFG.max_speed_m_s)
+
+
+def test_a_reroute_climbs_no_higher_than_max_climb_m() -> None:
+    """The reroute's offset point is within the episode's climb ceiling too."""
+    sim = reach(State.MONITOR, DecisionConfig(action="reroute", max_climb_m=4.0))
+    goto, _ = sim.tick(ThreatLevel.AVOID, escape=(0.0, 0.0, -1.0), alt_m=20.0)
+    assert goto.kind is CommandKind.GOTO
+    assert goto.args["alt_amsl_m"] == pytest.approx(520.0 + 4.0)
 
 
 def test_retriggers_are_limited_per_track() -> None:
@@ -827,8 +837,9 @@ def test_never_resume_while_a_threat_is_present(
 def test_every_velocity_command_is_within_bounds(
     cfg: DecisionConfig, flight: list[dict[str, Any]], data: st.DataObject
 ) -> None:
-    """Setpoints never exceed max_speed_m_s, never descend at or below the altitude floor, and
-    always go across at least 0.8 of their speed (the vertical part never takes over)."""
+    """Setpoints never exceed max_speed_m_s, never descend at or below the altitude floor nor
+    climb at or above the episode's ceiling, and always go across at least 0.8 of their speed
+    (the vertical part never takes over)."""
     sim = _start(cfg, data)
     for tick in flight:
         for c in _fly(sim, tick):
@@ -836,6 +847,9 @@ def test_every_velocity_command_is_within_bounds(
                 v = (c.args["forward_m_s"], c.args["right_m_s"], c.args["down_m_s"])
                 assert norm(v) <= cfg.max_speed_m_s + 1e-9
                 assert math.hypot(v[0], v[1]) >= 0.8 * norm(v) - 1e-9
+                ceiling = sim.state.climb_ceiling_m
+                if ceiling is not None and tick["alt_m"] >= ceiling:
+                    assert c.args["down_m_s"] >= 0.0
                 if tick["alt_m"] <= cfg.min_altitude_m:
                     assert c.args["down_m_s"] <= 0.0
                 assert c.args["yawspeed_deg_s"] == 0.0
@@ -1117,11 +1131,12 @@ def test_an_imminent_threat_mid_sidestep_keeps_the_sidestep_going() -> None:
     sim.until(State.HOLD, level=ThreatLevel.STOP, ttc_s=0.5)
     assert sim.state.transition is not None
     assert sim.state.transition.cause == Event.AVOID_TIMEOUT.value
-    # The threat outlasted the sidestep: no second one (it would climb and drift on).
-    for _ in range(100):
-        kinds = _kinds(sim.tick(ThreatLevel.STOP, ttc_s=0.5))
-        assert sim.state.state is State.HOLD
-        assert CommandKind.VELOCITY_BODY not in kinds
+    # A threat that stays: a few more sidesteps (re-triggers), then a hold for the operator,
+    # never climbing past the episode's ceiling.
+    ceiling = sim.state.climb_ceiling_m
+    assert ceiling is not None
+    sim.until(State.OPERATOR_HOLD, limit=4000, level=ThreatLevel.STOP, ttc_s=0.5)
+    assert sim.state.climb_ceiling_m == ceiling
 
 
 @pytest.mark.parametrize("state", [State.MONITOR, State.HOLD])
