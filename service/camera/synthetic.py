@@ -56,17 +56,20 @@ def intrinsics_for(cfg: CameraConfig) -> Intrinsics:
 class RenderProcess:
     """``World.render`` in a child process (spawned: no state shared with the service).
 
-    The world is sent once, at start; each ``render`` sends the pose and the intruders and waits
-    for the frame. The child draws the sensor noise from its own Generator seeded with ``seed``,
-    so a process renders exactly what ``world.render(..., np.random.default_rng(seed))`` does in
-    sequence. It ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group, systemd's
-    stop the whole cgroup: the service decides when its camera stops) and ends when the pipe
-    closes, whatever ended the service. A render that fails or times out ends the child: the
-    renderer is then broken, and every later ``render`` raises (a late reply would otherwise
-    answer the next request).
+    The world is sent once, at start, or (``world`` None) built in the child from ``seed``, so
+    that its textures take no memory in the service; each ``render`` sends the pose and the
+    intruders and waits for the frame. The child draws the sensor noise from its own Generator
+    seeded with ``seed``, so a process renders exactly what ``world.render(...,
+    np.random.default_rng(seed))`` does in sequence. It ignores SIGINT and SIGTERM (a Ctrl-C
+    reaches the whole process group, systemd's stop the whole cgroup: the service decides when
+    its camera stops) and ends when the pipe closes, whatever ended the service. A render that
+    fails or times out ends the child: the renderer is then broken, and every later ``render``
+    raises (a late reply would otherwise answer the next request).
     """
 
-    def __init__(self, world: World, seed: int, *, timeout_s: float = _RENDER_TIMEOUT_S) -> None:
+    def __init__(
+        self, world: World | None, seed: int, *, timeout_s: float = _RENDER_TIMEOUT_S
+    ) -> None:
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self.timeout_s = timeout_s
@@ -140,13 +143,16 @@ class RenderProcess:
             self._process.join(_CLOSE_TIMEOUT_S)
 
 
-def _render_loop(conn: Connection, world: World, seed: int) -> None:
+def _render_loop(conn: Connection, world: World | None, seed: int) -> None:
     """The child: render each request until the pipe closes."""
     import cv2  # noqa: PLC0415 - the child's own imports
+
+    from service.sim.scene import World  # noqa: PLC0415
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     cv2.setNumThreads(1)  # one core for the camera, the other for the service
+    world = world if world is not None else World(seed)
     rng = np.random.default_rng(seed)
     while True:
         try:
@@ -194,10 +200,11 @@ class SyntheticSource:
         self._fps = cfg.fps
         self._pose = pose
         self._intruders = intruders
-        self._world = world if world is not None else World(seed)
         self._appearance = appearance if appearance is not None else Appearance()
         self._rng = np.random.default_rng(seed)
-        self.renderer = RenderProcess(self._world, seed) if process else None
+        # Rendering apart, a world not given is built there (its textures stay out of here).
+        self.renderer = RenderProcess(world, seed) if process else None
+        self._world = world if world is not None or process else World(seed)
         self._pace = pace
         self._clock = clock
         self._sleep = sleep
@@ -228,6 +235,7 @@ class SyntheticSource:
                 self._intr, self._pose(), self._intruders(t_s), self._appearance
             )
         else:
+            assert self._world is not None  # built above when rendering here
             rendered = self._world.render(
                 self._intr, self._pose(), self._intruders(t_s), self._appearance, self._rng
             )

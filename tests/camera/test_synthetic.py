@@ -213,3 +213,19 @@ def test_an_unclosed_render_process_does_not_hold_up_the_exit(tmp_path: Path) ->
         timeout=120,
     )
     assert done.returncode == 0, done.stderr
+
+
+def test_a_render_process_builds_a_world_not_given_itself() -> None:
+    """Without a world the child builds the seed's own (its textures stay out of the service):
+    the frames are those of that world rendered here."""
+    here = SyntheticSource(CFG, pose=lambda: POSE, intruders=Encounter(), seed=4, pace=False)
+    apart = SyntheticSource(
+        CFG, pose=lambda: POSE, intruders=Encounter(), seed=4, pace=False, process=True
+    )
+    try:
+        a, b = here.read(), apart.read()
+        assert a is not None
+        assert b is not None
+        assert np.array_equal(a.image, b.image)
+    finally:
+        apart.close()
