@@ -51,6 +51,7 @@ GEOMETRIES: dict[str, Vec3] = {
     "hovering": (0.0, 0.0, 0.0),
     "descending": (-3.0, 0.0, 1.5),  # from ahead and above, coming down at us
 }
+ESCAPES = ("fly_on", "hold", "away", "level", "diagonal")  # the keys of `escapes`, in order
 DT_S = 0.01
 HORIZON_S = 8.0
 
@@ -102,13 +103,15 @@ def escapes(cfg: DecisionConfig, bearing: Vec3) -> dict[str, Vec3 | None]:
     and NED agree), m/s."""
     away = escape_direction(bearing, (1.0, 0.0, 0.0))
     level_cfg = cfg.model_copy(update={"vertical_m_s": 0.0})
-    return {
+    out: dict[str, Vec3 | None] = {
         "fly_on": None,
         "hold": (0.0, 0.0, 0.0),
         "away": scale(away, cfg.max_speed_m_s),
         "level": scale(sidestep_direction(away, level_cfg), cfg.max_speed_m_s),
         "diagonal": scale(sidestep_direction(away, cfg), cfg.max_speed_m_s),
     }
+    assert tuple(out) == ESCAPES
+    return out
 
 
 def model(
@@ -174,12 +177,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         result: dict[str, Any] = {
             "speed_m_s": args.speed,
             "latency_s": args.latency_s,
-            "escapes": list(escapes(cfg, (1.0, 0.0, 0.0))),
+            "escapes": list(ESCAPES),
             "closest_approach_m": table,
         }
         print(json.dumps(result, indent=1))
         return 0
-    labels = list(escapes(cfg, (1.0, 0.0, 0.0)))
+    labels = ESCAPES
     print(f"closest approach, m (vehicle {args.speed:g} m/s, setpoint after {args.latency_s:g} s)")
     print(f"{'geometry':<16}{'range m':>8}" + "".join(f"{label:>10}" for label in labels))
     for name, rows in table.items():
