@@ -170,6 +170,24 @@ def _render_loop(conn: Connection, world: World | None, seed: int) -> None:
             return
 
 
+_Render = Callable[
+    ["Intrinsics", "CameraPose", Sequence["Intruder"], "Appearance"], "RenderedFrame"
+]
+
+
+def _in_process(world: World, seed: int) -> _Render:
+    """``world.render`` here, its sensor noise from a Generator seeded with ``seed`` (as the
+    render process draws it)."""
+    rng = np.random.default_rng(seed)
+
+    def render(
+        intr: Intrinsics, pose: CameraPose, intruders: Sequence[Intruder], appearance: Appearance
+    ) -> RenderedFrame:
+        return world.render(intr, pose, intruders, appearance, rng)
+
+    return render
+
+
 class SyntheticSource:
     """Renders ``cfg.width x cfg.height`` frames at ``cfg.fps`` from ``pose()`` and intruders.
 
@@ -201,10 +219,13 @@ class SyntheticSource:
         self._pose = pose
         self._intruders = intruders
         self._appearance = appearance if appearance is not None else Appearance()
-        self._rng = np.random.default_rng(seed)
         # Rendering apart, a world not given is built there (its textures stay out of here).
         self.renderer = RenderProcess(world, seed) if process else None
-        self._world = world if world is not None or process else World(seed)
+        self._render = (
+            self.renderer.render
+            if self.renderer is not None
+            else _in_process(world if world is not None else World(seed), seed)
+        )
         self._pace = pace
         self._clock = clock
         self._sleep = sleep
@@ -230,15 +251,7 @@ class SyntheticSource:
         else:
             t_capture = now
             t_s = self._next_id / self._fps
-        if self.renderer is not None:
-            rendered = self.renderer.render(
-                self._intr, self._pose(), self._intruders(t_s), self._appearance
-            )
-        else:
-            assert self._world is not None  # built above when rendering here
-            rendered = self._world.render(
-                self._intr, self._pose(), self._intruders(t_s), self._appearance, self._rng
-            )
+        rendered = self._render(self._intr, self._pose(), self._intruders(t_s), self._appearance)
         self.last_truth = rendered.objects
         frame = Frame(self._next_id, t_capture, True, rendered.image, "synthetic")
         self._next_id += 1
