@@ -131,6 +131,38 @@ class TrackConfig(_Section):
         return self
 
 
+class AppearanceConfig(_Section):
+    """The appearance cue (service/vision/appearance.py): spots that stand out from a plain
+    background, watched until they loom or move against it, then detections."""
+
+    enabled: bool = True
+    pyramid_level: int = Field(1, ge=0, le=3)  # on the frame reduced 2**level times
+    max_size_px: int = Field(25, ge=3, le=99)  # the horizontal line of the top-hat, input px
+    min_contrast: float = Field(6.0, gt=0.0)  # grey levels off the background, reduced frame
+    min_ratio: float = Field(6.0, gt=1.0)  # response over the mean response around it
+    ratio_window_px: int = Field(51, ge=3)  # ... over a square this wide, input px
+    max_aspect: float = Field(3.0, ge=1.0)  # a spot's box: neither side over this x the other + 1
+    max_ring: float = Field(0.3, gt=0.0, le=1.0)  # the ring around it: response <= this x contrast
+    max_candidates: int = Field(16, ge=1, le=256)  # per frame, the highest ratio first
+    gate_px: float = Field(6.0, gt=0.0)  # association gate (plus half the size), input px
+    max_misses: int = Field(3, ge=0)  # frames without a sighting before a watch ends
+    velocity_alpha: float = Field(0.3, gt=0.0, le=1.0)  # smoothing of the drift per frame
+    min_frames: int = Field(12, ge=4)  # sightings before a candidate can be promoted
+    history_frames: int = Field(45, ge=4, le=300)  # sightings the growth is fitted over
+    min_growth_per_s: float = Field(0.15, gt=0.0)  # growth faster than the background, 1/s
+    min_growth_t: float = Field(4.0, gt=0.0)  # ... with this t-statistic
+    min_residual_px_per_frame: float = Field(0.3, gt=0.0)  # or drift against it, px/frame
+    promote_frames: int = Field(4, ge=1)  # ... at this many sightings in a row
+    max_sweep_px_per_frame: float = Field(1.5, gt=0.0)  # moving faster in the image: start over
+    max_roll_deg: float = Field(3.0, gt=0.0)  # ... or the camera rolled more since: start over
+
+    @model_validator(mode="after")
+    def _history(self) -> AppearanceConfig:
+        if self.history_frames < self.min_frames:
+            raise ValueError("history_frames must be at least min_frames")
+        return self
+
+
 class VisionConfig(_Section):
     # OpenCV worker threads (0: OpenCV's default, one per core). At 640x480 on a companion
     # computer's few cores, one thread costs least: a pool's hand-offs and spinning cost more
@@ -141,6 +173,7 @@ class VisionConfig(_Section):
     egomotion: EgoMotionConfig = EgoMotionConfig()
     detect: DetectConfig = DetectConfig()
     track: TrackConfig = TrackConfig()
+    appearance: AppearanceConfig = AppearanceConfig()
 
 
 # --- camera -------------------------------------------------------------------------------------

@@ -69,7 +69,8 @@ class EgoMotion:
 
 @dataclass(frozen=True, slots=True)
 class Detection:
-    """One moving object: blocks whose residual speed exceeded the threshold, 8-connected."""
+    """One object: blocks whose residual speed exceeded the threshold, 8-connected (cue "motion"),
+    or a spot on a plain background that loomed or drifted against it (cue "appearance")."""
 
     bbox_px: tuple[int, int, int, int]  # x, y, w, h in input-frame pixels
     center_px: tuple[float, float]
@@ -80,6 +81,13 @@ class Detection:
     # The object's size in input pixels (square root of its area): from its own pixels where
     # they stand out from the background around it, else from its blocks; 0 before that is known.
     size_px: float = 0.0
+    # Its largest extent in input pixels, from its own pixels (as size_px); 0 where they were
+    # not told from the background. Looming is measured on it: a bird's span holds as its
+    # wings beat, while its area halves.
+    span_px: float = 0.0
+    # What found it: "motion" (residual flow, the paper's cue) or "appearance" (a spot on a
+    # plain background that loomed or drifted against it: service/vision/appearance.py).
+    cue: str = "motion"
 
 
 @dataclass(frozen=True, slots=True)

@@ -74,6 +74,7 @@ def refine_extent(
                 bbox_px=(x0 + box[0], y0 + box[1], box[2], box[3]),
                 center_px=(center[0] + x0, center[1] + y0),
                 size_px=size,
+                span_px=float(max(box[2], box[3])),
             )
     return fallback
 

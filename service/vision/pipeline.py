@@ -23,7 +23,8 @@ from numpy.typing import NDArray
 
 from service.config import EgoMotionConfig, VisionConfig
 from service.errors import FrameError
-from service.messages import Detections, EgoMotion, FlowField, Tracks
+from service.messages import Detection, Detections, EgoMotion, FlowField, Tracks
+from service.vision.appearance import WatchState, find_candidates, watch
 from service.vision.blockflow import BlockFlow, block_centers, block_flow, rescan
 from service.vision.detect import (
     Change,
@@ -274,6 +275,7 @@ class Perceiver:
         self._fps = fps
         self._det = DetectorState()
         self._trk = TrackerState()
+        self._watch = WatchState()
         self._ego = _EgoFilter(cfg.egomotion)
 
     def step(self, flow: FlowField) -> Perception:
@@ -282,6 +284,7 @@ class Perceiver:
             ego = no_motion(self._cfg.egomotion.model)
             dets = Detections(flow.frame_id, flow.t_capture, False, (), 0.0, ego, (h, w))
             self._trk, tracks = update(self._trk, (), self._cfg.track, fps=self._fps)
+            self._watch = WatchState()
             return Perception(
                 dets,
                 Tracks(flow.frame_id, flow.t_capture, False, tracks, (h, w), False, self._fps),
@@ -310,6 +313,17 @@ class Perceiver:
             objects = tuple(refine_extent(o, gray, flow.block_px, dc) for o in objects)
         else:
             objects = tuple(replace(o, size_px=block_size_px(o)) for o in objects)
+        ac = self._cfg.appearance
+        if ac.enabled and gray is not None:
+            self._watch, spots = watch(
+                self._watch,
+                find_candidates(gray, ac),
+                ac,
+                fps=self._fps,
+                ego=ego.matrix,
+                axis_px=(0.5 * (w - 1), 0.5 * (h - 1)),
+            )
+            objects += tuple(d for d in spots if not _covered(d, objects))
         dets = Detections(flow.frame_id, flow.t_capture, True, objects, threshold, ego, (h, w))
         self._trk, tracks = update(
             self._trk, objects, self._cfg.track, fps=self._fps, ego=ego.matrix
@@ -319,6 +333,16 @@ class Perceiver:
             Tracks(flow.frame_id, flow.t_capture, True, tracks, (h, w), ego.valid, self._fps),
             residual,
         )
+
+
+def _covered(spot: Detection, objects: tuple[Detection, ...], margin_px: int = 4) -> bool:
+    """The spot's centre lies in (or within ``margin_px`` of) a motion detection's box: the
+    motion cue has it already."""
+    x, y = spot.center_px
+    return any(
+        bx - margin_px <= x <= bx + bw + margin_px and by - margin_px <= y <= by + bh + margin_px
+        for bx, by, bw, bh in (o.bbox_px for o in objects)
+    )
 
 
 class Pipeline:

@@ -62,6 +62,7 @@ class _TrackState:
     misses: int
     anchors: tuple[_Anchor, ...]  # oldest first, at most two
     sizes: tuple[tuple[int, float], ...]  # (age, log size) of the recent hits
+    spans: tuple[tuple[int, float], ...]  # (age, log pixel span) of the recent hits with one
     growth: float
     last: Detection | None
 
@@ -74,6 +75,22 @@ class TrackerState:
 
 def _size(det: Detection) -> float:
     return det.size_px if det.size_px > 0.0 else block_size_px(det)
+
+
+def _with_span(
+    spans: tuple[tuple[int, float], ...], age: int, det: Detection, keep: int
+) -> tuple[tuple[int, float], ...]:
+    """The recent pixel spans (the largest extent of its own pixels, where the extent found
+    one), this hit's added: (age, log span), none older than ``2 * keep`` frames."""
+    if det.span_px > 0.0:
+        spans = (*spans, (age, math.log(det.span_px)))
+    return tuple(s for s in spans if s[0] > age - 2 * keep)[-keep:]
+
+
+def _growth_points(t: _TrackState) -> tuple[tuple[int, float], ...]:
+    """What the growth rate is fitted to: the pixel spans where there are enough of them (a
+    bird's span holds as its wings beat, while its area halves), else the sizes."""
+    return t.spans if len(t.spans) >= _MIN_GROWTH_SAMPLES else t.sizes
 
 
 def _mat(h: F64) -> Mat:
@@ -98,10 +115,28 @@ def _slope(points: tuple[tuple[int, float], ...]) -> float:
     return sum((p[0] - mt) * (p[1] - ms) for p in points) / den if den > 0 else 0.0
 
 
+def associate(predicted: F64, found: F64, gate: F64) -> dict[int, int]:
+    """Greedy nearest-first association of ``found`` points (m, 2) to ``predicted`` ones
+    (n, 2), each inside its own ``gate`` (n,): {predicted index: found index}."""
+    dist = np.hypot(
+        found[None, :, 0] - predicted[:, None, 0], found[None, :, 1] - predicted[:, None, 1]
+    )
+    pi_s, fi_s = np.nonzero(dist <= gate[:, None])
+    matched: dict[int, int] = {}
+    used: set[int] = set()
+    for k in np.argsort(dist[pi_s, fi_s], kind="stable").tolist():
+        pi, fi = int(pi_s[k]), int(fi_s[k])
+        if pi in matched or fi in used:
+            continue
+        matched[pi] = fi
+        used.add(fi)
+    return matched
+
+
 def _public(t: _TrackState, fps: float) -> Track:
     ttc = None
     # Sizes come in whole blocks: a growth rate fitted over a few of them is noise.
-    if t.growth > _MIN_GROWTH_PER_FRAME and len(t.sizes) >= _MIN_GROWTH_SAMPLES:
+    if t.growth > _MIN_GROWTH_PER_FRAME and len(_growth_points(t)) >= _MIN_GROWTH_SAMPLES:
         ttc = 1.0 / (t.growth * fps)
     return Track(
         track_id=t.track_id,
@@ -168,20 +203,10 @@ def update(
     matched: dict[int, int] = {}
     pred = predicted_centers(state, h)
     if n_t and n_d:
-        centers = np.array([d.center_px for d in detections], np.float64)
-        p = np.array(pred, np.float64)
         gate = cfg.gate_px + 0.5 * np.array([t.size_px for t in state.tracks])
-        dist = np.hypot(centers[None, :, 0] - p[:, None, 0], centers[None, :, 1] - p[:, None, 1])
-        # Greedy nearest-first association inside each track's gate.
-        ti_s, di_s = np.nonzero(dist <= gate[:, None])
-        order = np.argsort(dist[ti_s, di_s], kind="stable")
-        used_d: set[int] = set()
-        for k in order.tolist():
-            ti, di = int(ti_s[k]), int(di_s[k])
-            if ti in matched or di in used_d:
-                continue
-            matched[ti] = di
-            used_d.add(di)
+        matched = associate(
+            np.array(pred, np.float64), np.array([d.center_px for d in detections]), gate
+        )
 
     out: list[_TrackState] = []
     a = cfg.velocity_alpha
@@ -211,6 +236,7 @@ def update(
             history = ((t.history << 1) | 1) & window_mask
             good = ((t.consistent << 1) | agrees) & window_mask
             sizes = (*t.sizes, (t.age, math.log(_size(d))))[-cfg.growth_frames :]
+            spans = _with_span(t.spans, t.age, d, cfg.growth_frames)
             g = cfg.growth_alpha
             out.append(
                 replace(
@@ -228,7 +254,9 @@ def update(
                     misses=0,
                     anchors=anchors,
                     sizes=sizes,
-                    growth=(1 - g) * t.growth + g * _slope(sizes),
+                    spans=spans,
+                    growth=(1 - g) * t.growth
+                    + g * _slope(_growth_points(replace(t, sizes=sizes, spans=spans))),
                     last=d,
                 )
             )
@@ -269,6 +297,7 @@ def update(
                 misses=0,
                 anchors=(_Anchor(*d.center_px, 0.0, 0.0, 0),),
                 sizes=((0, math.log(_size(d))),),
+                spans=_with_span((), 0, d, cfg.growth_frames),
                 growth=0.0,
                 last=d,
             )

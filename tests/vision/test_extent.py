@@ -62,6 +62,7 @@ def test_an_object_on_sky_gets_its_own_centre_and_size(
     assert out.center_px[0] == pytest.approx(cx - 0.5, abs=0.5)
     assert out.center_px[1] == pytest.approx(cy - 0.5, abs=0.5)
     assert out.size_px == pytest.approx(math.sqrt(w * h), rel=0.1)
+    assert out.span_px == pytest.approx(max(w, h), abs=2.0)  # whole pixels, partial ones in
     bx, by, bw, bh = out.bbox_px
     assert bx <= x0 + 1
     assert by <= y0 + 1
@@ -78,6 +79,7 @@ def test_a_textured_background_keeps_the_blocks() -> None:
     out = refine_extent(det, image, BLOCK, CFG)
     assert out.bbox_px == det.bbox_px
     assert out.center_px == det.center_px
+    assert out.span_px == 0.0  # no span from blocks
     assert out.size_px == pytest.approx(block_size_px(det))
 
 

@@ -178,3 +178,56 @@ def test_the_flow_step_searches_unexplained_blocks_again(radius: int, found: boo
         assert abs(field.u_px[row, col] - 24.0) > 4.0
     # the background stays still either way
     assert np.abs(field.u_px[:2, :]).max() < 0.5
+
+
+def _first_sighting_m(appearance: bool) -> tuple[float | None, int]:
+    """An encounter's crosser (a pale bird converging at a steady bearing, on the horizon)
+    filmed from a straight flight until it is 12 m away: the range at which a detection first
+    covers it, and the number of appearance-cue detections elsewhere."""
+    import math
+
+    from service.sim.encounter import make_encounter
+    from service.sim.scene import Appearance, CameraPose, Intrinsics, World
+
+    spec = make_encounter(1, 1)
+    assert (spec.geometry, spec.kind, spec.polarity) == ("crossing_left", "bird", "bright")
+    m = spec.mission
+    start = (0.0, 0.0, -m.alt_m)
+    traj = spec.trajectory(0.0, start)
+    world, intr = World(0), Intrinsics.from_hfov(640, 480, 70.0)
+    cfg = VisionConfig()
+    cfg = cfg.model_copy(
+        update={"appearance": cfg.appearance.model_copy(update={"enabled": appearance})}
+    )
+    pipe, rng = Pipeline(cfg), np.random.default_rng(0)
+    cn, ce = m.leg_ne
+    first, elsewhere = None, 0
+    for k in range(10_000):
+        t = k / 30.0
+        pos = (start[0] + cn * m.speed_m_s * t, start[1] + ce * m.speed_m_s * t, start[2])
+        bird = traj.at(t)
+        assert bird is not None
+        distance = math.dist(bird.position_ned_m, pos)
+        if distance < 12.0:
+            break
+        pose = CameraPose(pos, m.heading_deg, -3.0, 0.0)
+        frame = world.render(intr, pose, [bird], Appearance(), rng)
+        (truth,) = frame.objects
+        x, y, w, h = truth.bbox_px
+        for d in pipe.step(frame.image, k, t).detections.objects:
+            bx, by, bw, bh = d.bbox_px
+            if bx < x + w and x < bx + bw and by < y + h and y < by + bh:
+                first = first or distance
+            elif d.cue == "appearance":
+                elsewhere += 1
+    return first, elsewhere
+
+
+def test_a_crosser_on_a_steady_bearing_is_seen_farther_out_by_its_appearance() -> None:
+    """Motion alone finds this bird only about 12 m out (it keeps its bearing, on blank sky);
+    its appearance (a spot that looms faster than the background) farther: 18 m or more."""
+    seen, elsewhere = _first_sighting_m(appearance=True)
+    assert seen is not None
+    assert seen >= 18.0
+    assert elsewhere == 0
+    assert _first_sighting_m(appearance=False)[0] is None

@@ -139,3 +139,26 @@ def test_a_tracks_size_is_the_median_of_its_recent_hits() -> None:
     out = _run(frames)
     assert out[-1][0].size_px == pytest.approx(12.0)
     assert out[2][0].size_px == pytest.approx(12.0)  # median of 12, 12.5, 3
+
+
+def test_growth_comes_from_the_span_where_the_extent_measures_one() -> None:
+    """A bird's area halves as its wings beat while its span holds: the span sets the growth."""
+    cfg = TrackConfig(growth_alpha=1.0)
+    frames = []
+    for k in range(20):
+        area_size = 10.0 * 1.02**k * (0.6 if k % 2 else 1.0)  # wings up, wings level
+        det = replace(_det(320.0, 240.0, vx=0.0, size=32), size_px=area_size)
+        frames.append((replace(det, span_px=20.0 * 1.02**k),))
+    track = _run(frames, cfg)[-1][0]
+    assert track.growth_per_frame == pytest.approx(math.log(1.02), rel=0.05)
+
+
+def test_sporadic_spans_leave_the_growth_to_the_sizes() -> None:
+    """Fewer spans than the fit needs: the sizes, every hit's, give the growth."""
+    cfg = TrackConfig(growth_alpha=1.0)
+    frames = []
+    for k in range(20):
+        det = replace(_det(320.0, 240.0, vx=0.0, size=32), size_px=10.0 * 1.02**k)
+        frames.append((replace(det, span_px=50.0 if k % 5 == 0 else 0.0),))
+    track = _run(frames, cfg)[-1][0]
+    assert track.growth_per_frame == pytest.approx(math.log(1.02), rel=0.05)

@@ -1,0 +1,455 @@
+"""The appearance cue: small objects that stand out from a plain background, watched until they
+show that they loom or move against it.
+
+Motion against the background is the paper's cue, and it fails where the threat is worst. An
+object on a collision course keeps its bearing; at our own altitude it sits on the horizon, in
+front of a far background that hardly moves, so its residual flow is near zero until it is
+close; over open sky its blocks have no texture to match, so their flow weighs nothing. Yet it
+is plainly visible: a dark or bright spot on the sky or the haze at the horizon. This cue finds
+such spots and keeps them as candidates until they give themselves away: by growing faster
+than the background at their place (looming), or by moving against it. Only then do they
+become detections (cue "appearance"); a spot that does neither (a far tree on the horizon, a
+wisp of cloud) never does.
+
+Candidates: the top-hats of the grey frame by a horizontal line ``max_size_px`` long (dark:
+closing - frame; bright: frame - opening). A horizontal line keeps the horizon and the far
+ground's horizontal bands, which are wider than it, and removes anything narrower; so the
+response is what a small object adds to its background, even astride the horizon. Over
+texture everything responds: a response counts only where it is ``min_ratio`` times the mean
+response around it (``ratio_window_px``), which a lone object on a plain background is and a
+patch of texture is not. Streaks (no side within ``max_aspect`` of the other: the far ground's
+fields squeezed into lines at the horizon, masts) are not spots; nor is anything within half a
+line of the frame's edge. The ``max_candidates`` components with the highest ratio are kept.
+
+Candidate tracks: candidates are associated nearest-first inside a gate around where the
+ego-motion carries each track. Per track, the log of its size against the background's own
+log expansion there (the ego-motion's local scale), and its position against where the
+background at its first sighting has gone. Promoted when, over at least ``min_frames``
+sightings, the log size has grown by a slope of ``min_growth_per_s`` or more with a
+t-statistic of ``min_growth_t``, or the position has drifted by ``min_residual_px_per_frame``
+on average; both against the ego-motion and against the image itself (the ego-motion is the
+ground's: it has the sky shrink and drift in forward flight, where clouds do neither); at
+``promote_frames`` sightings in a row (one chance excursion of a noisy size is not looming),
+and for as long as it goes on doing so: a spot is a detection only while it shows itself. A
+spot that sweeps across the image faster than ``max_sweep_px_per_frame`` (the camera turns), or
+that the camera's roll has turned by more than ``max_roll_deg`` against the line, is watched
+afresh: what it measures then changes with the motion, and what the cue is for, an object on
+a collision course, sits still in the image.
+Pure: state in, state out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from service.config import AppearanceConfig
+from service.messages import Detection
+from service.vision.track import associate
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+
+_PAD_PX = 2  # a candidate's size counts the pixels this near it
+_SIZE_FRACTION = 0.3  # ... that respond with this fraction of its contrast or more
+_CONTRAST_QUANTILE = 0.9  # full cover: this quantile of the candidate's response
+_SEEDS_PER_CANDIDATE = 2  # seeds grown at most, per candidate wanted
+_MIN_UPRIGHT = 0.3  # a spot's response to the vertical line: at least this of its contrast
+_RING_PX = 3  # the ring around a spot that must be plain: this wide, one pixel out
+_RING_PERCENTILE = 75.0  # ... this percentile of its response
+_CELL_PX = 8  # the mean response around a seed is taken on a grid of cells this wide
+
+
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """One spot that stands out from the background around it (input-frame pixels)."""
+
+    bbox_px: tuple[int, int, int, int]
+    center_px: tuple[float, float]
+    size_px: float  # square root of its area, partial pixels counted by their response
+    contrast: float  # grey levels above (bright) or below (dark) its background
+    ratio: float  # its response over the mean response around it
+
+
+def _top_hats(
+    gray: NDArray[np.uint8], side: int, *, vertical: bool = False
+) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    """The dark and the bright top-hat by a line ``side`` long (horizontal, or vertical)."""
+    line = cv2.getStructuringElement(cv2.MORPH_RECT, (1, side) if vertical else (side, 1))
+    dark = cv2.morphologyEx(gray, cv2.MORPH_BLACKHAT, line)
+    bright = cv2.morphologyEx(gray, cv2.MORPH_TOPHAT, line)
+    return np.asarray(dark, np.uint8), np.asarray(bright, np.uint8)
+
+
+def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Candidate, ...]:
+    """The spots of ``gray`` (H, W uint8) that stand out from a plain background, the
+    highest ratio first, at most ``cfg.max_candidates``.
+
+    Seeds are the local maxima of each top-hat that clear ``min_contrast`` and ``min_ratio``
+    times the mean response around them (on a grid of cells), away from the frame's edge.
+    The seeds with the highest ratio are grown into their components within a window
+    of two lines, until ``max_candidates`` spots are found."""
+    if gray.ndim != 2 or gray.dtype != np.uint8:
+        raise ValueError(f"gray must be a 2-D uint8 image, got {gray.dtype} {gray.shape}")
+    level = cfg.pyramid_level
+    work = gray
+    for _ in range(level):
+        work = np.asarray(cv2.pyrDown(work), np.uint8)
+    if level == 0:
+        work = np.asarray(cv2.GaussianBlur(work, (3, 3), 0.8), np.uint8)
+    side = _line_px(cfg)
+    h, w = work.shape
+    edge = side // 2  # the top-hat sees a mirrored background within half a line of the edge
+    if h <= 2 * edge or w <= 2 * edge:
+        return ()
+    cell = _CELL_PX
+    win = max((cfg.ratio_window_px >> level) // cell, 1) | 1  # in cells
+    three = np.ones((3, 3), np.uint8)
+    seeds: list[tuple[float, int, int, int, float]] = []  # ratio, which, x, y, local mean
+    resp = _Responses(work, _top_hats(work, side), _top_hats(work, side, vertical=True), side)
+    gw, gh = -(-w // cell), -(-h // cell)
+    for which, response in enumerate(resp.line):
+        # The mean response around each pixel, on a grid of cells (a ratio test needs no more).
+        cells = cv2.resize(response, (gw, gh), interpolation=cv2.INTER_AREA)
+        local = np.asarray(cv2.blur(cells.astype(np.float32), (win, win)), np.float32)
+        bar = np.ceil(np.maximum(cfg.min_ratio * local, cfg.min_contrast))
+        bar_px = cv2.resize(
+            np.minimum(bar, 255).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST
+        )
+        seed = cv2.bitwise_and(
+            cv2.compare(response, bar_px, cv2.CMP_GE),
+            cv2.compare(response, cv2.dilate(response, three), cv2.CMP_GE),
+        )
+        seed[:edge], seed[h - edge :], seed[:, :edge], seed[:, w - edge :] = 0, 0, 0, 0
+        points = cv2.findNonZero(seed)
+        if points is None:
+            continue
+        points = points.reshape(-1, 2)
+        xs, ys = points[:, 0], points[:, 1]
+        around = local[ys // cell, xs // cell]
+        ratio = response[ys, xs] / np.maximum(around, 1.0)
+        seeds.extend(zip(ratio.tolist(), [which] * xs.size, xs.tolist(), ys.tolist(),
+                         around.tolist(), strict=True))  # fmt: skip
+    seeds.sort(key=lambda s: -s[0])
+    found: list[Candidate] = []
+    for ratio, which, x, y, mean in seeds[: _SEEDS_PER_CANDIDATE * cfg.max_candidates]:
+        if len(found) >= cfg.max_candidates:
+            break
+        if any(_inside(x, y, c.bbox_px) for c in found):
+            continue  # another maximum of a spot already found
+        floor = max(cfg.min_contrast, cfg.min_ratio * mean)
+        spot = _grow(resp, which, (x, y), floor, cfg)
+        if spot is not None:
+            found.append(replace(spot, ratio=ratio))
+    return tuple(_to_input(c, level) for c in found)
+
+
+def _line_px(cfg: AppearanceConfig) -> int:
+    """The top-hat's line on the working image (odd)."""
+    return max(cfg.max_size_px >> cfg.pyramid_level, 3) | 1
+
+
+def _to_input(c: Candidate, level: int) -> Candidate:
+    """A candidate on the image reduced ``level`` times as one on the input frame."""
+    if level == 0:
+        return c
+    k = 1 << level
+    x, y, bw, bh = c.bbox_px
+    # pyrDown's pixel i is centred on the input's pixel 2i.
+    return replace(
+        c,
+        bbox_px=(x * k, y * k, bw * k, bh * k),
+        center_px=(c.center_px[0] * k, c.center_px[1] * k),
+        size_px=c.size_px * k,
+    )
+
+
+def _quantile(values: F32) -> float:
+    """``_CONTRAST_QUANTILE`` of the values (a spot's contrast, robust to one hot pixel)."""
+    k = int(_CONTRAST_QUANTILE * (values.size - 1))
+    return float(np.partition(values, k)[k])
+
+
+def _percentile(values: F32, q: float) -> float:
+    k = int(q / 100.0 * (values.size - 1))
+    return float(np.partition(values, k)[k])
+
+
+def _inside(x: int, y: int, box: tuple[int, int, int, int]) -> bool:
+    return box[0] <= x < box[0] + box[2] and box[1] <= y < box[1] + box[3]
+
+
+@dataclass(frozen=True, slots=True)
+class _Responses:
+    """The working image and its top-hats (dark, bright) by the horizontal and the vertical
+    line ``side`` long."""
+
+    work: NDArray[np.uint8]
+    line: tuple[NDArray[np.uint8], NDArray[np.uint8]]
+    upright: tuple[NDArray[np.uint8], NDArray[np.uint8]]
+    side: int
+
+
+def _grow(
+    resp: _Responses, which: int, seed: tuple[int, int], floor: float, cfg: AppearanceConfig
+) -> Candidate | None:
+    """The component of the ``which`` (0 dark, 1 bright) top-hat >= ``floor`` around the
+    ``seed`` pixel, measured; None when it is no spot:
+
+    - reaching half a line from the seed (a band, texture: the line did not remove it);
+    - a streak (the far ground's fields squeezed into lines at the horizon; masts, wires);
+    - not standing out along a vertical line too (the notch of an edge: a cloud's, not
+      horizontal, or turned by the camera's roll);
+    - its ring of background responding to either top-hat more than ``max_ring`` of its
+      contrast (texture).
+
+    The response of all of these to the horizontal line changes with their contrast, their
+    angle and their surroundings, which would read as looming."""
+    response, other = resp.line[which], resp.line[1 - which]
+    side, (x, y) = resp.side, seed
+    h, w = response.shape
+    reach = side // 2 + 1
+    wx0, wy0 = max(x - reach, 0), max(y - reach, 0)
+    wx1, wy1 = min(x + reach + 1, w), min(y + reach + 1, h)
+    r = response[wy0:wy1, wx0:wx1].astype(np.float32)
+    both = r + other[wy0:wy1, wx0:wx1]  # the background's texture, dark and bright
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(
+        (r >= floor).astype(np.uint8), connectivity=8
+    )
+    label = int(labels[y - wy0, x - wx0])
+    bx, by, bw, bh = (int(v) for v in stats[label, :4])
+    if bx == 0 or by == 0 or bx + bw == r.shape[1] or by + bh == r.shape[0]:
+        return None
+    aspect = cfg.max_aspect
+    if bw > aspect * bh + 1 or bh > aspect * bw + 1:
+        return None
+    own_all = (labels == label).astype(np.uint8)
+    inside = own_all > 0
+    contrast = max(_quantile(r[inside]), 1e-6)
+    upright = resp.upright[which][wy0:wy1, wx0:wx1].astype(np.float32)
+    # (Some of it: the lower half of a pale spot astride the horizon is darker than the sky.)
+    if float(upright[inside].max()) < max(_MIN_UPRIGHT * contrast, cfg.min_contrast):
+        return None
+    near = cv2.dilate(own_all, np.ones((3, 3), np.uint8))
+    ring = cv2.dilate(own_all, np.ones((2 * _RING_PX + 3,) * 2, np.uint8)) > near
+    limit = cfg.max_ring * contrast
+    if ring.any() and _percentile(both[ring], _RING_PERCENTILE) > limit:
+        return None
+    size = _size(r, own_all)
+    if size is None:
+        return None
+    (cx, cy), area = size
+    return Candidate(
+        (wx0 + bx, wy0 + by, bw, bh), (wx0 + cx, wy0 + cy), math.sqrt(area), contrast, 0.0
+    )
+
+
+def _size(response: F32, own: NDArray[np.uint8]) -> tuple[tuple[float, float], float] | None:
+    """(centre, area) in the window of a spot (``own``: its component there) from its
+    top-hat: the pixels near it that respond with a fixed fraction of its contrast or more,
+    each counted by how much. A fixed fraction keeps the measure when the exposure or the
+    haze changes the contrast (a fixed floor would read that as growth)."""
+    square = response
+    inside = own > 0
+    contrast = _quantile(square[inside])
+    if contrast <= 0.0:
+        return None
+    pixels = (square >= _SIZE_FRACTION * contrast) & (
+        cv2.dilate(own, np.ones((2 * _PAD_PX + 1,) * 2, np.uint8)) > 0
+    )
+    cover = np.where(pixels, np.minimum(square / contrast, 1.0), 0.0)
+    area = max(float(cover.sum()), 1.0)
+    cx = float(cover.sum(axis=0) @ np.arange(cover.shape[1])) / area
+    cy = float(cover.sum(axis=1) @ np.arange(cover.shape[0])) / area
+    return (cx, cy), area
+
+
+# --------------------------------------------------------------------------- candidate tracks
+
+
+@dataclass(frozen=True, slots=True)
+class _Watch:
+    """One candidate watched over frames."""
+
+    watch_id: int
+    center: tuple[float, float]
+    anchor: tuple[float, float]  # the first sighting, carried along with the background
+    origin: tuple[float, float]  # the first sighting, where it was in the image
+    frames: int  # since the first sighting
+    misses: int
+    velocity: tuple[float, float]  # against the background, px/frame, smoothed
+    background_log: float  # the background's log expansion since the first sighting
+    rolled_deg: float  # the camera's roll about its axis since the first sighting
+    samples: tuple[tuple[int, float, float], ...]  # (frame, log size, background_log), recent
+    streak: int  # consecutive sightings that met a promotion test
+    last: Candidate
+
+
+@dataclass(frozen=True, slots=True)
+class WatchState:
+    watches: tuple[_Watch, ...] = ()
+    next_id: int = 1
+
+
+def _forward(ego: F64 | None) -> F64:
+    """previous -> current frame points (the inverse of the ego-motion's matrix)."""
+    if ego is None:
+        return np.eye(3)
+    return np.asarray(np.linalg.inv(ego), np.float64)
+
+
+def _apply(m: F64, pts: F64) -> F64:
+    """(n, 2) points through a homogeneous 3x3."""
+    h = np.c_[pts, np.ones(len(pts))] @ m.T
+    den = np.where(np.abs(h[:, 2]) > 1e-9, h[:, 2], 1e-9)
+    return np.asarray(h[:, :2] / den[:, None], np.float64)
+
+
+def _local(m: F64, pts: F64) -> tuple[F64, F64]:
+    """At each point, how ``m`` changes the background there from frame to frame: the log of
+    its size (its Jacobian's determinant, square-rooted) and its turn, degrees (the rotation
+    part of the Jacobian)."""
+    p0 = _apply(m, pts)
+    px, py = _apply(m, pts + np.array([1.0, 0.0])), _apply(m, pts + np.array([0.0, 1.0]))
+    a, b = px - p0, py - p0  # the Jacobian's columns
+    det = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    turn = np.degrees(np.arctan2(a[:, 1] - b[:, 0], a[:, 0] + b[:, 1]))
+    return np.asarray(0.5 * np.log(np.maximum(det, 1e-9)), np.float64), turn
+
+
+def _growth(t: F64, v: F64) -> tuple[float, float]:
+    """Least-squares slope (1/frame) of ``v`` over ``t`` and its t-statistic (0, 0 for < 4)."""
+    n = len(t)
+    if n < 4:
+        return 0.0, 0.0
+    tc = t - t.mean()
+    den = float(tc @ tc)
+    if den <= 0:
+        return 0.0, 0.0
+    slope = float(tc @ (v - v.mean())) / den
+    resid = v - v.mean() - slope * tc
+    se = math.sqrt(max(float(resid @ resid), 1e-12) / (n - 2) / den)
+    return slope, slope / se
+
+
+def _shows_itself(w: _Watch, cfg: AppearanceConfig, fps: float) -> bool:
+    """This sighting meets a promotion test: looming or drift against the background."""
+    if len(w.samples) < cfg.min_frames:
+        return False
+    frame, log_size, background = np.array(w.samples, np.float64).T
+    # Against the ego-motion, and against the image itself: the ego-motion is the ground's,
+    # and it mispredicts what is as far as the sky (clouds neither shrink nor drift).
+    slope, t = min(_growth(frame, log_size - background), _growth(frame, log_size))
+    if slope * fps >= cfg.min_growth_per_s and t >= cfg.min_growth_t:
+        return True
+    drift = min(math.dist(w.center, w.anchor), math.dist(w.center, w.origin))
+    return drift >= cfg.min_residual_px_per_frame * w.frames
+
+
+def watch(
+    state: WatchState,
+    candidates: tuple[Candidate, ...],
+    cfg: AppearanceConfig,
+    *,
+    fps: float = 30.0,
+    ego: F64 | None = None,
+    axis_px: tuple[float, float] = (0.0, 0.0),
+) -> tuple[WatchState, tuple[Detection, ...]]:
+    """Carry the watched candidates into this frame, take this frame's candidates, and give
+    a detection for each one seen now that shows itself. ``ego`` maps current-frame points to
+    the previous frame (the ego-motion's matrix; None: a still camera); ``axis_px`` is where
+    the optical axis meets the frame (its centre), about which the camera rolls."""
+    fwd = _forward(ego)
+    olds = state.watches
+    if olds:
+        centers = np.array([w.center for w in olds], np.float64)
+        carried = _apply(fwd, centers)
+        anchors = _apply(fwd, np.array([w.anchor for w in olds], np.float64))
+        grow, _ = _local(fwd, centers)
+    else:
+        carried = anchors = np.zeros((0, 2))
+        grow = np.zeros(0)
+    # The camera's roll: the turn at the image's centre (off it, forward flight over the
+    # ground shears the background, which reads as a turn).
+    roll = float(_local(fwd, np.array([axis_px], np.float64))[1][0])
+    pred = carried + np.array([w.velocity for w in olds], np.float64).reshape(-1, 2)
+    matched: dict[int, int] = {}
+    if olds and candidates:
+        gate = cfg.gate_px + 0.5 * np.array([w.last.size_px for w in olds])
+        matched = associate(pred, np.array([c.center_px for c in candidates]), gate)
+    out: list[_Watch] = []
+    detections: list[Detection] = []
+    a = cfg.velocity_alpha
+    for wi, old in enumerate(olds):
+        # Carried into this frame, unseen so far.
+        w = replace(
+            old,
+            center=(float(pred[wi, 0]), float(pred[wi, 1])),
+            anchor=(float(anchors[wi, 0]), float(anchors[wi, 1])),
+            frames=old.frames + 1,
+            misses=old.misses + 1,
+            background_log=old.background_log + float(grow[wi]),
+            rolled_deg=old.rolled_deg + roll,
+        )
+        if wi not in matched:
+            if w.misses <= cfg.max_misses:
+                out.append(w)
+            continue
+        c = candidates[matched[wi]]
+        swept = math.dist(c.center_px, old.center) > cfg.max_sweep_px_per_frame
+        if swept or abs(w.rolled_deg) > cfg.max_roll_deg:
+            # Swept across the image (the camera turns): what it measures while it moves is
+            # blurred, interpolated and seen through a changing perspective. Turned by the
+            # camera's roll: its extent along the line changes with its angle to it. Either
+            # reads as growth: watch it afresh.
+            out.append(_first_sighting(old.watch_id, c))
+            continue
+        vx, vy = c.center_px[0] - carried[wi, 0], c.center_px[1] - carried[wi, 1]
+        sample = (w.frames, math.log(c.size_px), w.background_log)
+        seen = replace(
+            w,
+            center=c.center_px,
+            misses=0,
+            velocity=((1 - a) * w.velocity[0] + a * vx, (1 - a) * w.velocity[1] + a * vy),
+            samples=(*w.samples, sample)[-cfg.history_frames :],
+            last=c,
+        )
+        seen = replace(seen, streak=seen.streak + 1 if _shows_itself(seen, cfg, fps) else 0)
+        out.append(seen)
+        if seen.streak >= cfg.promote_frames:
+            detections.append(_detection(seen))
+    next_id = state.next_id
+    taken = set(matched.values())
+    for ci, c in enumerate(candidates):
+        if ci in taken:
+            continue
+        out.append(_first_sighting(next_id, c))
+        next_id += 1
+    return WatchState(tuple(out), next_id), tuple(detections)
+
+
+def _first_sighting(watch_id: int, c: Candidate) -> _Watch:
+    return _Watch(
+        watch_id, c.center_px, c.center_px, c.center_px, 0, 0, (0.0, 0.0), 0.0, 0.0,
+        ((0, math.log(c.size_px), 0.0),), 0, c,
+    )  # fmt: skip
+
+
+def _detection(w: _Watch) -> Detection:
+    c = w.last
+    vx, vy = w.velocity
+    return Detection(
+        bbox_px=c.bbox_px,
+        center_px=c.center_px,
+        velocity_px_per_frame=(vx, vy),
+        direction_deg=float(np.degrees(np.arctan2(vy, vx))),
+        area_blocks=0,
+        score=c.ratio,
+        size_px=c.size_px,
+        span_px=float(max(c.bbox_px[2], c.bbox_px[3])),
+        cue="appearance",
+    )
