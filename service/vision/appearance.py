@@ -17,15 +17,18 @@ ground's horizontal bands, which are wider than it, and removes anything narrowe
 response is what a small object adds to its background, even astride the horizon. Over
 texture everything responds: a response counts only where it is ``min_ratio`` times the mean
 response around it (``ratio_window_px``), which a lone object on a plain background is and a
-patch of texture is not. Streaks (no side within ``max_aspect`` of the other: the far ground's
-fields squeezed into lines at the horizon, masts) are not spots; nor is anything within half a
-line of the frame's edge. The ``max_candidates`` components with the highest ratio are kept.
+patch of texture is not. Not spots: streaks (no side within ``max_aspect`` of the other: the
+far ground's fields squeezed into lines at the horizon, masts); the notches of edges (a spot
+stands out along a vertical line too); spots whose ring of background responds to either
+top-hat by more than ``max_ring`` of their contrast (texture); anything within half a line of
+the frame's edge. The ``max_candidates`` components with the highest ratio are kept, on the
+frame reduced ``pyramid_level`` times.
 
 Candidate tracks: candidates are associated nearest-first inside a gate around where the
-ego-motion carries each track. Per track, the log of its size against the background's own
+ego-motion carries each track. Per track, the log of its span against the background's own
 log expansion there (the ego-motion's local scale), and its position against where the
 background at its first sighting has gone. Promoted when, over at least ``min_frames``
-sightings, the log size has grown by a slope of ``min_growth_per_s`` or more with a
+sightings, the log span has grown by a slope of ``min_growth_per_s`` or more with a
 t-statistic of ``min_growth_t``, or the position has drifted by ``min_residual_px_per_frame``
 on average; both against the ego-motion and against the image itself (the ego-motion is the
 ground's: it has the sky shrink and drift in forward flight, where clouds do neither); at
@@ -56,11 +59,10 @@ F64 = NDArray[np.float64]
 
 _PAD_PX = 2  # a candidate's size counts the pixels this near it
 _SIZE_FRACTION = 0.3  # ... that respond with this fraction of its contrast or more
-_CONTRAST_QUANTILE = 0.9  # full cover: this quantile of the candidate's response
 _SEEDS_PER_CANDIDATE = 2  # seeds grown at most, per candidate wanted
 _MIN_UPRIGHT = 0.3  # a spot's response to the vertical line: at least this of its contrast
 _RING_PX = 3  # the ring around a spot that must be plain: this wide, one pixel out
-_RING_PERCENTILE = 75.0  # ... this percentile of its response
+_RING_QUANTILE = 0.75  # ... this quantile of its response
 _CELL_PX = 8  # the mean response around a seed is taken on a grid of cells this wide
 
 
@@ -71,6 +73,7 @@ class Candidate:
     bbox_px: tuple[int, int, int, int]
     center_px: tuple[float, float]
     size_px: float  # square root of its area, partial pixels counted by their response
+    span_px: float  # its length along its longest axis (from the same pixels' spread)
     contrast: float  # grey levels above (bright) or below (dark) its background
     ratio: float  # its response over the mean response around it
 
@@ -165,17 +168,14 @@ def _to_input(c: Candidate, level: int) -> Candidate:
         bbox_px=(x * k, y * k, bw * k, bh * k),
         center_px=(c.center_px[0] * k, c.center_px[1] * k),
         size_px=c.size_px * k,
+        span_px=c.span_px * k,
     )
 
 
-def _quantile(values: F32) -> float:
-    """``_CONTRAST_QUANTILE`` of the values (a spot's contrast, robust to one hot pixel)."""
-    k = int(_CONTRAST_QUANTILE * (values.size - 1))
-    return float(np.partition(values, k)[k])
-
-
-def _percentile(values: F32, q: float) -> float:
-    k = int(q / 100.0 * (values.size - 1))
+def _quantile(values: F32, q: float = 0.9) -> float:
+    """The ``q`` quantile of the values, nearest below (a spot's contrast at 0.9: robust to
+    one hot pixel)."""
+    k = int(q * (values.size - 1))
     return float(np.partition(values, k)[k])
 
 
@@ -237,35 +237,38 @@ def _grow(
     near = cv2.dilate(own_all, np.ones((3, 3), np.uint8))
     ring = cv2.dilate(own_all, np.ones((2 * _RING_PX + 3,) * 2, np.uint8)) > near
     limit = cfg.max_ring * contrast
-    if ring.any() and _percentile(both[ring], _RING_PERCENTILE) > limit:
+    if ring.any() and _quantile(both[ring], _RING_QUANTILE) > limit:
         return None
-    size = _size(r, own_all)
-    if size is None:
-        return None
-    (cx, cy), area = size
+    (cx, cy), area, span = _size(r, own_all, contrast)
     return Candidate(
-        (wx0 + bx, wy0 + by, bw, bh), (wx0 + cx, wy0 + cy), math.sqrt(area), contrast, 0.0
+        (wx0 + bx, wy0 + by, bw, bh), (wx0 + cx, wy0 + cy), math.sqrt(area), span, contrast, 0.0
     )
 
 
-def _size(response: F32, own: NDArray[np.uint8]) -> tuple[tuple[float, float], float] | None:
-    """(centre, area) in the window of a spot (``own``: its component there) from its
-    top-hat: the pixels near it that respond with a fixed fraction of its contrast or more,
-    each counted by how much. A fixed fraction keeps the measure when the exposure or the
-    haze changes the contrast (a fixed floor would read that as growth)."""
-    square = response
-    inside = own > 0
-    contrast = _quantile(square[inside])
-    if contrast <= 0.0:
-        return None
-    pixels = (square >= _SIZE_FRACTION * contrast) & (
+def _size(
+    response: F32, own: NDArray[np.uint8], contrast: float
+) -> tuple[tuple[float, float], float, float]:
+    """(centre, area, span) in the window of a spot (``own``: its component there) from its
+    top-hat: the pixels near it that respond with a fixed fraction of its ``contrast`` or
+    more, each counted by how much. A fixed fraction keeps the measure when the exposure or
+    the haze changes the contrast (a fixed floor would read that as growth). The span is the
+    length of a bar with the same spread along the longest axis (sqrt(12 lambda_max), plus
+    the pixel's own width): a bird's wingspan, which holds as its wings beat while its area
+    halves."""
+    pixels = (response >= _SIZE_FRACTION * contrast) & (
         cv2.dilate(own, np.ones((2 * _PAD_PX + 1,) * 2, np.uint8)) > 0
     )
-    cover = np.where(pixels, np.minimum(square / contrast, 1.0), 0.0)
+    cover = np.where(pixels, np.minimum(response / contrast, 1.0), 0.0)
     area = max(float(cover.sum()), 1.0)
-    cx = float(cover.sum(axis=0) @ np.arange(cover.shape[1])) / area
-    cy = float(cover.sum(axis=1) @ np.arange(cover.shape[0])) / area
-    return (cx, cy), area
+    cols, rows = np.arange(cover.shape[1]), np.arange(cover.shape[0])
+    cx = float(cover.sum(axis=0) @ cols) / area
+    cy = float(cover.sum(axis=1) @ rows) / area
+    dx, dy = cols - cx, rows - cy
+    sxx = float(cover.sum(axis=0) @ (dx * dx)) / area
+    syy = float(cover.sum(axis=1) @ (dy * dy)) / area
+    sxy = float(dy @ cover @ dx) / area
+    lam = 0.5 * (sxx + syy) + math.sqrt(max(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
+    return (cx, cy), area, math.sqrt(12.0 * lam) + 1.0
 
 
 # --------------------------------------------------------------------------- candidate tracks
@@ -284,7 +287,7 @@ class _Watch:
     velocity: tuple[float, float]  # against the background, px/frame, smoothed
     background_log: float  # the background's log expansion since the first sighting
     rolled_deg: float  # the camera's roll about its axis since the first sighting
-    samples: tuple[tuple[int, float, float], ...]  # (frame, log size, background_log), recent
+    samples: tuple[tuple[int, float, float], ...]  # (frame, log span, background_log), recent
     streak: int  # consecutive sightings that met a promotion test
     last: Candidate
 
@@ -400,7 +403,8 @@ def watch(
                 out.append(w)
             continue
         c = candidates[matched[wi]]
-        swept = math.dist(c.center_px, old.center) > cfg.max_sweep_px_per_frame
+        # The background's motion there, not the spot's (whose centre jitters as wings beat).
+        swept = math.dist(carried[wi], old.center) > cfg.max_sweep_px_per_frame
         if swept or abs(w.rolled_deg) > cfg.max_roll_deg:
             # Swept across the image (the camera turns): what it measures while it moves is
             # blurred, interpolated and seen through a changing perspective. Turned by the
@@ -409,7 +413,7 @@ def watch(
             out.append(_first_sighting(old.watch_id, c))
             continue
         vx, vy = c.center_px[0] - carried[wi, 0], c.center_px[1] - carried[wi, 1]
-        sample = (w.frames, math.log(c.size_px), w.background_log)
+        sample = (w.frames, math.log(c.span_px), w.background_log)
         seen = replace(
             w,
             center=c.center_px,
@@ -435,7 +439,7 @@ def watch(
 def _first_sighting(watch_id: int, c: Candidate) -> _Watch:
     return _Watch(
         watch_id, c.center_px, c.center_px, c.center_px, 0, 0, (0.0, 0.0), 0.0, 0.0,
-        ((0, math.log(c.size_px), 0.0),), 0, c,
+        ((0, math.log(c.span_px), 0.0),), 0, c,
     )  # fmt: skip
 
 
@@ -450,6 +454,6 @@ def _detection(w: _Watch) -> Detection:
         area_blocks=0,
         score=c.ratio,
         size_px=c.size_px,
-        span_px=float(max(c.bbox_px[2], c.bbox_px[3])),
+        span_px=c.span_px,
         cue="appearance",
     )

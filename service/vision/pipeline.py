@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from service.config import EgoMotionConfig, VisionConfig
 from service.errors import FrameError
 from service.messages import Detection, Detections, EgoMotion, FlowField, Tracks
-from service.vision.appearance import WatchState, find_candidates, watch
+from service.vision.appearance import Candidate, WatchState, find_candidates, watch
 from service.vision.blockflow import BlockFlow, block_centers, block_flow, rescan
 from service.vision.detect import (
     Change,
@@ -315,14 +315,16 @@ class Perceiver:
             objects = tuple(replace(o, size_px=block_size_px(o)) for o in objects)
         ac = self._cfg.appearance
         if ac.enabled and gray is not None:
+            candidates = find_candidates(gray, ac)
             self._watch, spots = watch(
                 self._watch,
-                find_candidates(gray, ac),
+                candidates,
                 ac,
                 fps=self._fps,
                 ego=ego.matrix,
                 axis_px=(0.5 * (w - 1), 0.5 * (h - 1)),
             )
+            objects = tuple(_measured_by_spot(o, candidates) for o in objects)
             objects += tuple(d for d in spots if not _covered(d, objects))
         dets = Detections(flow.frame_id, flow.t_capture, True, objects, threshold, ego, (h, w))
         self._trk, tracks = update(
@@ -333,6 +335,26 @@ class Perceiver:
             Tracks(flow.frame_id, flow.t_capture, True, tracks, (h, w), ego.valid, self._fps),
             residual,
         )
+
+
+def _measured_by_spot(det: Detection, candidates: tuple[Candidate, ...]) -> Detection:
+    """A motion detection with exactly one of this frame's appearance candidates inside its
+    blocks takes its centre, size and span from it: the spot's measure holds astride the
+    horizon and on pale sky, where the extent may catch only a piece of a pale bird; and one
+    measure, whichever cue sees the object, keeps its growth rate from jumping."""
+    x, y, bw, bh = det.bbox_px
+    inside = [
+        c for c in candidates if x <= c.center_px[0] < x + bw and y <= c.center_px[1] < y + bh
+    ]
+    if len(inside) != 1:
+        return det
+    (c,) = inside
+    return replace(
+        det,
+        center_px=c.center_px,
+        size_px=c.size_px,
+        span_px=c.span_px,
+    )
 
 
 def _covered(spot: Detection, objects: tuple[Detection, ...], margin_px: int = 4) -> bool:

@@ -80,8 +80,8 @@ def test_bad_images_are_refused(image: np.ndarray) -> None:
 
 
 def _candidate(x: float, y: float, size: float) -> Candidate:
-    return Candidate((int(x - size / 2), int(y - size / 2), int(size), int(size)), (x, y), size,
-                     50.0, 10.0)  # fmt: skip
+    box = (int(x - size / 2), int(y - size / 2), int(size), int(size))
+    return Candidate(box, (x, y), size, size, 50.0, 10.0)
 
 
 def _run(
@@ -156,9 +156,13 @@ def _roll(deg: float, cx: float = 160.0, cy: float = 120.0) -> np.ndarray:
 
 
 def test_a_looming_spot_swept_across_the_image_is_watched_afresh() -> None:
-    """The camera turns: the spot races across the image, and its growth is not trusted."""
+    """The camera turns: the background (and the spot with it) races across the image, and
+    the spot's growth is not trusted; its own jitter (wings beating) is no sweep."""
     grow = lambda k: 5.0 * math.exp(0.6 * k / 30)  # noqa: E731
-    assert _run(60, lambda k: (60.0 + 2.0 * k, 60.0), grow) == []  # 2 px/frame in the image
+    pan = np.array([[1.0, 0, -2.0], [0, 1.0, 0], [0, 0, 1.0]])  # 2 px/frame to the right
+    assert _run(60, lambda k: (60.0 + 2.0 * k, 60.0), grow, ego=pan) == []
+    jitter = lambda k: (100.0 + 2.0 * (k % 2), 60.0)  # noqa: E731
+    assert _run(60, jitter, grow) != []
 
 
 def test_a_looming_spot_the_camera_rolls_is_watched_afresh() -> None:
