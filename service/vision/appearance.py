@@ -358,9 +358,9 @@ def watch(
     candidates: tuple[Candidate, ...],
     cfg: AppearanceConfig,
     *,
+    axis_px: tuple[float, float],
     fps: float = 30.0,
     ego: F64 | None = None,
-    axis_px: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[WatchState, tuple[Detection, ...]]:
     """Carry the watched candidates into this frame, take this frame's candidates, and give
     a detection for each one seen now that shows itself. ``ego`` maps current-frame points to

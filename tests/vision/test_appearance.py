@@ -14,6 +14,7 @@ from service.vision.appearance import Candidate, WatchState, find_candidates, wa
 CFG = AppearanceConfig()
 H, W = 240, 320
 HORIZON = 120
+AXIS = (0.5 * (W - 1), 0.5 * (H - 1))  # the frame's centre, about which the camera rolls
 
 
 def _scene(seed: int, texture: bool = False) -> np.ndarray:
@@ -93,7 +94,9 @@ def _run(
     """Frames (0-based) at which a detection came out."""
     state, out = WatchState(), []
     for k in range(n):
-        state, dets = watch(state, (_candidate(*center(k), size(k)),), CFG, fps=30.0, ego=ego)
+        state, dets = watch(
+            state, (_candidate(*center(k), size(k)),), CFG, axis_px=AXIS, fps=30.0, ego=ego
+        )
         if dets:
             assert [d.cue for d in dets] == ["appearance"]
             out.append(k)
@@ -140,11 +143,11 @@ def test_a_spot_growing_with_the_background_is_not_promoted() -> None:
 
 
 def test_a_spot_not_seen_for_longer_than_max_misses_is_forgotten() -> None:
-    state, _ = watch(WatchState(), (_candidate(50.0, 50.0, 5.0),), CFG)
+    state, _ = watch(WatchState(), (_candidate(50.0, 50.0, 5.0),), CFG, axis_px=AXIS)
     for _ in range(CFG.max_misses):
-        state, _ = watch(state, (), CFG)
+        state, _ = watch(state, (), CFG, axis_px=AXIS)
     assert len(state.watches) == 1
-    state, _ = watch(state, (), CFG)
+    state, _ = watch(state, (), CFG, axis_px=AXIS)
     assert state.watches == ()
 
 

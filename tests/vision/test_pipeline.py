@@ -231,3 +231,21 @@ def test_a_crosser_on_a_steady_bearing_is_seen_farther_out_by_its_appearance() -
     assert seen >= 18.0
     assert elsewhere == 0
     assert _first_sighting_m(appearance=False)[0] is None
+
+
+def test_a_motion_detection_takes_the_measure_of_the_one_spot_inside_it() -> None:
+    """One measure, whichever cue sees the object: a motion detection's blocks with exactly one
+    appearance spot inside take its centre, size and span; with none or two, nothing changes."""
+    from service.messages import Detection
+    from service.vision.appearance import Candidate
+    from service.vision.pipeline import _measured_by_spot
+
+    det = Detection((96, 48, 32, 32), (112.0, 64.0), (1.0, 0.0), 0.0, 4, 2.0, size_px=32.0)
+    spot = Candidate((100, 60, 9, 4), (104.5, 61.8), 5.1, 9.6, 40.0, 12.0)
+    out = _measured_by_spot(det, (spot,))
+    assert (out.center_px, out.size_px, out.span_px) == ((104.5, 61.8), 5.1, 9.6)
+    assert (out.bbox_px, out.velocity_px_per_frame) == (det.bbox_px, det.velocity_px_per_frame)
+    far = Candidate((300, 60, 9, 4), (304.5, 61.8), 5.1, 9.6, 40.0, 12.0)
+    assert _measured_by_spot(det, (far,)) == det
+    twin = Candidate((110, 70, 5, 5), (112.0, 72.0), 4.0, 6.0, 30.0, 9.0)
+    assert _measured_by_spot(det, (spot, twin)) == det
