@@ -113,7 +113,7 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
     win = max((cfg.ratio_window_px >> level) // cell, 1) | 1  # in cells
     three = np.ones((3, 3), np.uint8)
     seeds: list[tuple[float, int, int, int, float]] = []  # ratio, which, x, y, local mean
-    resp = _Responses(work, _top_hats(work, side), _top_hats(work, side, vertical=True), side)
+    resp = _Responses(_top_hats(work, side), _top_hats(work, side, vertical=True), side)
     gw, gh = -(-w // cell), -(-h // cell)
     for which, response in enumerate(resp.line):
         # The mean response around each pixel, on a grid of cells (a ratio test needs no more).
@@ -185,10 +185,9 @@ def _inside(x: int, y: int, box: tuple[int, int, int, int]) -> bool:
 
 @dataclass(frozen=True, slots=True)
 class _Responses:
-    """The working image and its top-hats (dark, bright) by the horizontal and the vertical
-    line ``side`` long."""
+    """The working image's top-hats (dark, bright) by the horizontal and the vertical line
+    ``side`` long."""
 
-    work: NDArray[np.uint8]
     line: tuple[NDArray[np.uint8], NDArray[np.uint8]]
     upright: tuple[NDArray[np.uint8], NDArray[np.uint8]]
     side: int

@@ -87,10 +87,12 @@ def _with_span(
     return tuple(s for s in spans if s[0] > age - 2 * keep)[-keep:]
 
 
-def _growth_points(t: _TrackState) -> tuple[tuple[int, float], ...]:
+def _growth_points(
+    sizes: tuple[tuple[int, float], ...], spans: tuple[tuple[int, float], ...]
+) -> tuple[tuple[int, float], ...]:
     """What the growth rate is fitted to: the pixel spans where there are enough of them (a
     bird's span holds as its wings beat, while its area halves), else the sizes."""
-    return t.spans if len(t.spans) >= _MIN_GROWTH_SAMPLES else t.sizes
+    return spans if len(spans) >= _MIN_GROWTH_SAMPLES else sizes
 
 
 def _mat(h: F64) -> Mat:
@@ -136,7 +138,10 @@ def associate(predicted: F64, found: F64, gate: F64) -> dict[int, int]:
 def _public(t: _TrackState, fps: float) -> Track:
     ttc = None
     # Sizes come in whole blocks: a growth rate fitted over a few of them is noise.
-    if t.growth > _MIN_GROWTH_PER_FRAME and len(_growth_points(t)) >= _MIN_GROWTH_SAMPLES:
+    if (
+        t.growth > _MIN_GROWTH_PER_FRAME
+        and len(_growth_points(t.sizes, t.spans)) >= _MIN_GROWTH_SAMPLES
+    ):
         ttc = 1.0 / (t.growth * fps)
     return Track(
         track_id=t.track_id,
@@ -255,8 +260,7 @@ def update(
                     anchors=anchors,
                     sizes=sizes,
                     spans=spans,
-                    growth=(1 - g) * t.growth
-                    + g * _slope(_growth_points(replace(t, sizes=sizes, spans=spans))),
+                    growth=(1 - g) * t.growth + g * _slope(_growth_points(sizes, spans)),
                     last=d,
                 )
             )
