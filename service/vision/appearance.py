@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 
 from service.config import AppearanceConfig
 from service.messages import Detection
+from service.vision.egomotion import predict
 from service.vision.track import associate
 
 F32 = NDArray[np.float32]
@@ -305,10 +306,9 @@ def _forward(ego: F64 | None) -> F64:
 
 
 def _apply(m: F64, pts: F64) -> F64:
-    """(n, 2) points through a homogeneous 3x3."""
-    h = np.c_[pts, np.ones(len(pts))] @ m.T
-    den = np.where(np.abs(h[:, 2]) > 1e-9, h[:, 2], 1e-9)
-    return np.asarray(h[:, :2] / den[:, None], np.float64)
+    """(n, 2) points through a homogeneous 3x3 (``egomotion.predict`` gives x - m(x))."""
+    u, v = predict(m, pts[:, 0], pts[:, 1])
+    return np.asarray(pts - np.stack([u, v], axis=1), np.float64)
 
 
 def _local(m: F64, pts: F64) -> tuple[F64, F64]:
