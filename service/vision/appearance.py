@@ -33,11 +33,13 @@ t-statistic of ``min_growth_t``, or the position has drifted by ``min_residual_p
 on average; both against the ego-motion and against the image itself (the ego-motion is the
 ground's: it has the sky shrink and drift in forward flight, where clouds do neither); at
 ``promote_frames`` sightings in a row (one chance excursion of a noisy size is not looming),
-and for as long as it goes on doing so: a spot is a detection only while it shows itself. A
-spot that sweeps across the image faster than ``max_sweep_px_per_frame`` (the camera turns), or
-that the camera's roll has turned by more than ``max_roll_deg`` against the line, is watched
-afresh: what it measures then changes with the motion, and what the cue is for, an object on
-a collision course, sits still in the image.
+and for as long as it goes on doing so, and ``hold_frames`` after: a spot is a detection only
+while it shows itself, or just did. A spot that sweeps across the image faster than
+``max_sweep_px_per_frame`` (the camera turns), or that the camera's roll has turned by more
+than ``max_roll_deg`` against the line, is watched afresh: what it measures then changes with
+the motion, and what the cue is for, an object on a collision course, sits still in the image.
+Watched afresh, a spot that was a detection stays one for the ``hold_frames``: that turn is
+often our own sidestep from it, the moment it must not drop out of sight.
 Pure: state in, state out.
 """
 
@@ -290,6 +292,7 @@ class _Watch:
     samples: tuple[tuple[int, float, float], ...]  # (frame, log span, background_log), recent
     streak: int  # consecutive sightings that met a promotion test
     last: Candidate
+    held: int = 0  # frames it stays a detection without meeting a test (see ``hold_frames``)
 
 
 @dataclass(frozen=True, slots=True)
@@ -409,7 +412,12 @@ def watch(
             # blurred, interpolated and seen through a changing perspective. Turned by the
             # camera's roll: its extent along the line changes with its angle to it. Either
             # reads as growth: watch it afresh.
-            out.append(_first_sighting(old.watch_id, c))
+            # A spot that was a detection stays one for ``hold_frames``: the turn is often
+            # our own sidestep from it, and it must not vanish from the threat assessment then.
+            fresh = replace(_first_sighting(old.watch_id, c), held=max(w.held - 1, 0))
+            out.append(fresh)
+            if fresh.held > 0:
+                detections.append(_detection(replace(fresh, velocity=w.velocity)))
             continue
         vx, vy = c.center_px[0] - carried[wi, 0], c.center_px[1] - carried[wi, 1]
         sample = (w.frames, math.log(c.span_px), w.background_log)
@@ -422,8 +430,10 @@ def watch(
             last=c,
         )
         seen = replace(seen, streak=seen.streak + 1 if _shows_itself(seen, cfg, fps) else 0)
+        promoted = seen.streak >= cfg.promote_frames
+        seen = replace(seen, held=cfg.hold_frames if promoted else max(w.held - 1, 0))
         out.append(seen)
-        if seen.streak >= cfg.promote_frames:
+        if promoted or seen.held > 0:
             detections.append(_detection(seen))
     next_id = state.next_id
     taken = set(matched.values())

@@ -89,13 +89,15 @@ def _run(
     n: int,
     center: Callable[[int], tuple[float, float]],
     size: Callable[[int], float],
-    ego: np.ndarray | None = None,
+    ego: np.ndarray | Callable[[int], np.ndarray | None] | None = None,
+    cfg: AppearanceConfig = CFG,
 ) -> list[int]:
-    """Frames (0-based) at which a detection came out."""
+    """Frames (0-based) at which a detection came out; ``ego`` may change with the frame."""
     state, out = WatchState(), []
     for k in range(n):
+        m = ego(k) if callable(ego) else ego
         state, dets = watch(
-            state, (_candidate(*center(k), size(k)),), CFG, axis_px=AXIS, fps=30.0, ego=ego
+            state, (_candidate(*center(k), size(k)),), cfg, axis_px=AXIS, fps=30.0, ego=m
         )
         if dets:
             assert [d.cue for d in dets] == ["appearance"]
@@ -175,3 +177,20 @@ def test_a_looming_spot_the_camera_rolls_is_watched_afresh() -> None:
     # the spot at the roll's centre, so it does not move in the image
     assert _run(60, lambda k: (160.0, 120.0), grow, ego=ego) == []
     assert _run(60, lambda k: (160.0, 120.0), grow) != []  # without the roll it is promoted
+
+
+def test_a_detection_stays_one_for_hold_frames_when_the_camera_starts_rolling() -> None:
+    """Promoted, then our own sidestep banks the camera: the roll has the spot watched afresh
+    every few frames (never long enough to be promoted again), yet it stays a detection for
+    hold_frames sightings; without the hold it vanishes as soon as the roll passes max_roll_deg."""
+    grow = lambda k: 5.0 * math.exp(0.6 * k / 30)  # noqa: E731
+    banking = lambda k: None if k < 60 else _roll(0.5)  # noqa: E731
+    at_centre = lambda k: (160.0, 120.0)  # noqa: E731
+    held = _run(150, at_centre, grow, ego=banking)
+    assert 59 in held  # promoted before the roll
+    first_reset = 60 + math.ceil(CFG.max_roll_deg / 0.5)
+    assert set(range(60, first_reset + CFG.hold_frames - 2)) <= set(held)
+    assert [k for k in held if k >= first_reset + CFG.hold_frames + 1] == []
+    dropped = _run(150, at_centre, grow, ego=banking, cfg=CFG.model_copy(update={"hold_frames": 0}))
+    assert 59 in dropped
+    assert [k for k in dropped if k > first_reset] == []
