@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -115,7 +116,7 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
     cell = _CELL_PX
     win = max((cfg.ratio_window_px >> level) // cell, 1) | 1  # in cells
     three = np.ones((3, 3), np.uint8)
-    seeds: list[tuple[float, int, int, int, float]] = []  # ratio, which, x, y, local mean
+    seeds: list[tuple[NDArray[Any], ...]] = []  # per top-hat: ratio, which, x, y, local mean
     resp = _Responses(_top_hats(work, side), _top_hats(work, side, vertical=True), side)
     gw, gh = -(-w // cell), -(-h // cell)
     for which, response in enumerate(resp.line):
@@ -134,15 +135,20 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
         points = cv2.findNonZero(seed)
         if points is None:
             continue
-        points = points.reshape(-1, 2)
+        points = points.reshape(-1, 2).astype(np.intp)
         xs, ys = points[:, 0], points[:, 1]
         around = local[ys // cell, xs // cell]
-        ratio = response[ys, xs] / np.maximum(around, 1.0)
-        seeds.extend(zip(ratio.tolist(), [which] * xs.size, xs.tolist(), ys.tolist(),
-                         around.tolist(), strict=True))  # fmt: skip
-    seeds.sort(key=lambda s: -s[0])
+        ratio = (response[ys, xs] / np.maximum(around, 1.0)).astype(np.float32)
+        seeds.append((ratio, np.full(xs.size, which, np.intp), xs, ys, around))
+    if not seeds:
+        return ()
+    ratio, which_of, xs, ys, around = (np.concatenate(parts) for parts in zip(*seeds, strict=True))
+    # The highest ratio first (ties in the order found), as many as may be grown.
+    best = np.argsort(-ratio, kind="stable")[: _SEEDS_PER_CANDIDATE * cfg.max_candidates]
+    top = zip(ratio[best].tolist(), which_of[best].tolist(), xs[best].tolist(),
+              ys[best].tolist(), around[best].tolist(), strict=True)  # fmt: skip
     found: list[Candidate] = []
-    for ratio, which, x, y, mean in seeds[: _SEEDS_PER_CANDIDATE * cfg.max_candidates]:
+    for r, which, x, y, mean in top:
         if len(found) >= cfg.max_candidates:
             break
         if any(_inside(x, y, c.bbox_px) for c in found):
@@ -150,7 +156,7 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
         floor = max(cfg.min_contrast, cfg.min_ratio * mean)
         spot = _grow(resp, which, (x, y), floor, cfg)
         if spot is not None:
-            found.append(replace(spot, ratio=ratio))
+            found.append(replace(spot, ratio=r))
     return tuple(_to_input(c, level) for c in found)
 
 
@@ -211,40 +217,63 @@ def _grow(
 
     The response of all of these to the horizontal line changes with their contrast, their
     angle and their surroundings, which would read as looming."""
-    response, other = resp.line[which], resp.line[1 - which]
+    response = resp.line[which]
     side, (x, y) = resp.side, seed
     h, w = response.shape
     reach = side // 2 + 1
     wx0, wy0 = max(x - reach, 0), max(y - reach, 0)
     wx1, wy1 = min(x + reach + 1, w), min(y + reach + 1, h)
     r = response[wy0:wy1, wx0:wx1].astype(np.float32)
-    both = r + other[wy0:wy1, wx0:wx1]  # the background's texture, dark and bright
     _, labels, stats, _ = cv2.connectedComponentsWithStats(
         (r >= floor).astype(np.uint8), connectivity=8
     )
     label = int(labels[y - wy0, x - wx0])
     bx, by, bw, bh = (int(v) for v in stats[label, :4])
-    if bx == 0 or by == 0 or bx + bw == r.shape[1] or by + bh == r.shape[0]:
-        return None
-    aspect = cfg.max_aspect
-    if bw > aspect * bh + 1 or bh > aspect * bw + 1:
-        return None
     own_all = (labels == label).astype(np.uint8)
-    inside = own_all > 0
-    contrast = max(_quantile(r[inside]), 1e-6)
-    upright = resp.upright[which][wy0:wy1, wx0:wx1].astype(np.float32)
-    # (Some of it: the lower half of a pale spot astride the horizon is darker than the sky.)
-    if float(upright[inside].max()) < max(_MIN_UPRIGHT * contrast, cfg.min_contrast):
-        return None
-    near = cv2.dilate(own_all, np.ones((3, 3), np.uint8))
-    ring = cv2.dilate(own_all, np.ones((2 * _RING_PX + 3,) * 2, np.uint8)) > near
-    limit = cfg.max_ring * contrast
-    if ring.any() and _quantile(both[ring], _RING_QUANTILE) > limit:
+    contrast = _spot_contrast(
+        resp, which, r, own_all, box=(bx, by, bw, bh), origin=(wx0, wy0), cfg=cfg
+    )
+    if contrast is None:
         return None
     (cx, cy), area, span = _size(r, own_all, contrast)
     return Candidate(
         (wx0 + bx, wy0 + by, bw, bh), (wx0 + cx, wy0 + cy), math.sqrt(area), span, contrast, 0.0
     )
+
+
+def _spot_contrast(
+    resp: _Responses,
+    which: int,
+    r: F32,
+    own: NDArray[np.uint8],
+    *,
+    box: tuple[int, int, int, int],
+    origin: tuple[int, int],
+    cfg: AppearanceConfig,
+) -> float | None:
+    """The contrast of a component ``own`` (its ``box``) of the window ``r`` of the response
+    (its corner at ``origin`` in the working image); None when it fails a test of ``_grow``."""
+    bx, by, bw, bh = box
+    if bx == 0 or by == 0 or bx + bw == r.shape[1] or by + bh == r.shape[0]:
+        return None
+    aspect = cfg.max_aspect
+    if bw > aspect * bh + 1 or bh > aspect * bw + 1:
+        return None
+    inside = own > 0
+    contrast = max(_quantile(r[inside]), 1e-6)
+    (wx0, wy0), (wh, ww) = origin, r.shape
+    window = np.s_[wy0 : wy0 + wh, wx0 : wx0 + ww]
+    # (Some of it: the lower half of a pale spot astride the horizon is darker than the sky.)
+    upright = float(resp.upright[which][window][inside].max())
+    if upright < max(_MIN_UPRIGHT * contrast, cfg.min_contrast):
+        return None
+    near = cv2.dilate(own, np.ones((3, 3), np.uint8))
+    ring = cv2.dilate(own, np.ones((2 * _RING_PX + 3,) * 2, np.uint8)) > near
+    if ring.any():
+        both = r[ring] + resp.line[1 - which][window][ring]  # the background's texture
+        if _quantile(both, _RING_QUANTILE) > cfg.max_ring * contrast:
+            return None
+    return contrast
 
 
 def _size(
@@ -326,33 +355,51 @@ def _local(m: F64, pts: F64) -> tuple[F64, F64]:
     return np.asarray(0.5 * np.log(np.maximum(det, 1e-9)), np.float64), turn
 
 
-def _growth(t: F64, v: F64) -> tuple[float, float]:
-    """Least-squares slope (1/frame) of ``v`` over ``t`` and its t-statistic (0, 0 for < 4)."""
-    n = len(t)
-    if n < 4:
-        return 0.0, 0.0
-    tc = t - t.mean()
-    den = float(tc @ tc)
-    if den <= 0:
-        return 0.0, 0.0
-    slope = float(tc @ (v - v.mean())) / den
-    resid = v - v.mean() - slope * tc
-    se = math.sqrt(max(float(resid @ resid), 1e-12) / (n - 2) / den)
-    return slope, slope / se
+def _growth(t: F64, v: F64, n: F64) -> tuple[F64, F64]:
+    """Per row, the least-squares slope (1/frame) of ``v`` over ``t`` and its t-statistic, over
+    the first ``n`` entries of the row (the rest is padding, zero in both); 0, 0 for rows of
+    fewer than four."""
+    ok = n >= 4
+    m = np.where(ok, n, 1.0)
+    mask = np.arange(t.shape[1])[None, :] < n[:, None]
+    tc = np.where(mask, t - ((t * mask).sum(1) / m)[:, None], 0.0)
+    vc = np.where(mask, v - ((v * mask).sum(1) / m)[:, None], 0.0)
+    den = (tc * tc).sum(1)
+    ok &= den > 0
+    den = np.where(ok, den, 1.0)
+    slope = (tc * vc).sum(1) / den
+    resid = vc - slope[:, None] * tc
+    se = np.sqrt(np.maximum((resid * resid).sum(1), 1e-12) / np.maximum(n - 2, 1) / den)
+    return np.where(ok, slope, 0.0), np.where(ok, slope / se, 0.0)
 
 
-def _shows_itself(w: _Watch, cfg: AppearanceConfig, fps: float) -> bool:
-    """This sighting meets a promotion test: looming or drift against the background."""
-    if len(w.samples) < cfg.min_frames:
-        return False
-    frame, log_size, background = np.array(w.samples, np.float64).T
-    # Against the ego-motion, and against the image itself: the ego-motion is the ground's,
-    # and it mispredicts what is as far as the sky (clouds neither shrink nor drift).
-    slope, t = min(_growth(frame, log_size - background), _growth(frame, log_size))
-    if slope * fps >= cfg.min_growth_per_s and t >= cfg.min_growth_t:
-        return True
-    drift = min(math.dist(w.center, w.anchor), math.dist(w.center, w.origin))
-    return drift >= cfg.min_residual_px_per_frame * w.frames
+def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> list[bool]:
+    """Which of these sightings meet a promotion test: looming or drift against the background.
+
+    Looming is judged against the ego-motion and against the image itself: the ego-motion is
+    the ground's, and it mispredicts what is as far as the sky (clouds neither shrink nor
+    drift); the slower of the two counts, with its t-statistic. All of them at once."""
+    if not ws:
+        return []
+    n = np.array([len(w.samples) for w in ws], np.float64)
+    width = int(n.max())
+    rows = np.zeros((len(ws), width, 3))
+    for i, w in enumerate(ws):
+        rows[i, : len(w.samples)] = w.samples
+    frame, log_span, background = rows[..., 0], rows[..., 1], rows[..., 2]
+    s_img, t_img = _growth(frame, log_span, n)
+    s_ego, t_ego = _growth(frame, log_span - background, n)
+    ego_slower = (s_ego < s_img) | ((s_ego == s_img) & (t_ego < t_img))
+    slope = np.where(ego_slower, s_ego, s_img)
+    tstat = np.where(ego_slower, t_ego, t_img)
+    looms = (n >= cfg.min_frames) & (slope * fps >= cfg.min_growth_per_s)
+    looms &= tstat >= cfg.min_growth_t
+    out = []
+    for w, loom in zip(ws, looms.tolist(), strict=True):
+        drift = min(math.dist(w.center, w.anchor), math.dist(w.center, w.origin))
+        moves = drift >= cfg.min_residual_px_per_frame * w.frames
+        out.append(len(w.samples) >= cfg.min_frames and (loom or moves))
+    return out
 
 
 def watch(
@@ -387,7 +434,8 @@ def watch(
         gate = cfg.gate_px + 0.5 * np.array([w.last.size_px for w in olds])
         matched = associate(pred, np.array([c.center_px for c in candidates]), gate)
     out: list[_Watch] = []
-    detections: list[Detection] = []
+    # In order: a detection, or where in ``out`` a sighting is that is judged below (all at once)
+    slots: list[Detection | int] = []
     a = cfg.velocity_alpha
     for wi, old in enumerate(olds):
         # Carried into this frame, unseen so far.
@@ -417,24 +465,32 @@ def watch(
             fresh = replace(_first_sighting(old.watch_id, c), held=max(w.held - 1, 0))
             out.append(fresh)
             if fresh.held > 0:
-                detections.append(_detection(replace(fresh, velocity=w.velocity)))
+                slots.append(_detection(replace(fresh, velocity=w.velocity)))
             continue
         vx, vy = c.center_px[0] - carried[wi, 0], c.center_px[1] - carried[wi, 1]
         sample = (w.frames, math.log(c.span_px), w.background_log)
-        seen = replace(
-            w,
-            center=c.center_px,
-            misses=0,
-            velocity=((1 - a) * w.velocity[0] + a * vx, (1 - a) * w.velocity[1] + a * vy),
-            samples=(*w.samples, sample)[-cfg.history_frames :],
-            last=c,
+        slots.append(len(out))
+        out.append(
+            replace(
+                w,
+                center=c.center_px,
+                misses=0,
+                velocity=((1 - a) * w.velocity[0] + a * vx, (1 - a) * w.velocity[1] + a * vy),
+                samples=(*w.samples, sample)[-cfg.history_frames :],
+                last=c,
+            )
         )
-        seen = replace(seen, streak=seen.streak + 1 if _shows_itself(seen, cfg, fps) else 0)
-        promoted = seen.streak >= cfg.promote_frames
-        seen = replace(seen, held=cfg.hold_frames if promoted else max(w.held - 1, 0))
-        out.append(seen)
-        if promoted or seen.held > 0:
-            detections.append(_detection(seen))
+    judged = [k for k in slots if isinstance(k, int)]
+    for i, shows in zip(judged, _show_themselves([out[i] for i in judged], cfg, fps), strict=True):
+        seen = out[i]
+        streak = seen.streak + 1 if shows else 0
+        held = cfg.hold_frames if streak >= cfg.promote_frames else max(seen.held - 1, 0)
+        out[i] = replace(seen, streak=streak, held=held)
+    detections = [
+        k if not isinstance(k, int) else _detection(out[k])
+        for k in slots
+        if not isinstance(k, int) or out[k].streak >= cfg.promote_frames or out[k].held > 0
+    ]
     next_id = state.next_id
     taken = set(matched.values())
     for ci, c in enumerate(candidates):
