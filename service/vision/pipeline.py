@@ -338,15 +338,17 @@ class Perceiver:
 
 
 def _measured_by_spot(det: Detection, candidates: tuple[Candidate, ...]) -> Detection:
-    """A motion detection with exactly one of this frame's appearance candidates inside its
-    blocks takes its centre, size and span from it: the spot's measure holds astride the
-    horizon and on pale sky, where the extent may catch only a piece of a pale bird; and one
-    measure, whichever cue sees the object, keeps its growth rate from jumping."""
+    """A motion detection whose own pixels the extent could not tell from the background (no
+    span) takes its centre, size and span from the one appearance candidate inside its blocks,
+    if there is exactly one: the spot's measure holds astride the horizon and on pale sky; and
+    one measure, whichever cue sees the object, keeps its growth rate from jumping. Where the
+    extent did measure the object, its measure stands: over a multicopter's or an overtaken
+    flyer's approach it grows more steadily than the spot's, which the line top-hat clips."""
     x, y, bw, bh = det.bbox_px
     inside = [
         c for c in candidates if x <= c.center_px[0] < x + bw and y <= c.center_px[1] < y + bh
     ]
-    if len(inside) != 1:
+    if len(inside) != 1 or det.span_px > 0.0:
         return det
     (c,) = inside
     return replace(

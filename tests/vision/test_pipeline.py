@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -234,8 +235,9 @@ def test_a_crosser_on_a_steady_bearing_is_seen_farther_out_by_its_appearance() -
 
 
 def test_a_motion_detection_takes_the_measure_of_the_one_spot_inside_it() -> None:
-    """One measure, whichever cue sees the object: a motion detection's blocks with exactly one
-    appearance spot inside take its centre, size and span; with none or two, nothing changes."""
+    """One measure, whichever cue sees the object: a motion detection's blocks without a span
+    of their own and with exactly one appearance spot inside take its centre, size and span;
+    with none or two, or a span the extent measured, nothing changes."""
     from service.messages import Detection
     from service.vision.appearance import Candidate
     from service.vision.pipeline import _measured_by_spot
@@ -249,3 +251,5 @@ def test_a_motion_detection_takes_the_measure_of_the_one_spot_inside_it() -> Non
     assert _measured_by_spot(det, (far,)) == det
     twin = Candidate((110, 70, 5, 5), (112.0, 72.0), 4.0, 6.0, 30.0, 9.0)
     assert _measured_by_spot(det, (spot, twin)) == det
+    measured = replace(det, center_px=(105.0, 62.0), size_px=7.0, span_px=12.0)
+    assert _measured_by_spot(measured, (spot,)) == measured
