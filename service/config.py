@@ -155,7 +155,7 @@ class AppearanceConfig(_Section):
     promote_frames: int = Field(4, ge=1)  # ... at this many sightings in a row
     max_sweep_px_per_frame: float = Field(1.5, gt=0.0)  # moving faster in the image: start over
     max_roll_deg: float = Field(3.0, gt=0.0)  # ... or the camera rolled more since: start over
-    hold_frames: int = Field(30, ge=0)  # a detection stays one this long after its last test
+    hold_frames: int = Field(30, ge=0)  # watched afresh, a detection stays one this long at most
 
     @model_validator(mode="after")
     def _history(self) -> AppearanceConfig:

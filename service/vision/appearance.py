@@ -33,13 +33,13 @@ t-statistic of ``min_growth_t``, or the position has drifted by ``min_residual_p
 on average; both against the ego-motion and against the image itself (the ego-motion is the
 ground's: it has the sky shrink and drift in forward flight, where clouds do neither); at
 ``promote_frames`` sightings in a row (one chance excursion of a noisy size is not looming),
-and for as long as it goes on doing so, and ``hold_frames`` after: a spot is a detection only
-while it shows itself, or just did. A spot that sweeps across the image faster than
-``max_sweep_px_per_frame`` (the camera turns), or that the camera's roll has turned by more
-than ``max_roll_deg`` against the line, is watched afresh: what it measures then changes with
-the motion, and what the cue is for, an object on a collision course, sits still in the image.
-Watched afresh, a spot that was a detection stays one for the ``hold_frames``: that turn is
-often our own sidestep from it, the moment it must not drop out of sight.
+and for as long as it goes on doing so: a spot is a detection only while it shows itself. A
+spot that sweeps across the image faster than ``max_sweep_px_per_frame`` (the camera turns), or
+that the camera's roll has turned by more than ``max_roll_deg`` against the line, is watched
+afresh: what it measures then changes with the motion, and what the cue is for, an object on a
+collision course, sits still in the image. Watched afresh, a spot that was a detection stays
+one for up to ``hold_frames`` sightings, until it has been watched long enough to be judged
+again: that turn is often our own sidestep from it, the moment it must not drop out of sight.
 Pure: state in, state out.
 """
 
@@ -321,7 +321,7 @@ class _Watch:
     samples: tuple[tuple[int, float, float], ...]  # (frame, log span, background_log), recent
     streak: int  # consecutive sightings that met a promotion test
     last: Candidate
-    held: int = 0  # frames it stays a detection without meeting a test (see ``hold_frames``)
+    held: int = 0  # sightings it stays a detection while it cannot be judged (``hold_frames``)
 
 
 @dataclass(frozen=True, slots=True)
@@ -484,7 +484,12 @@ def watch(
     for i, shows in zip(judged, _show_themselves([out[i] for i in judged], cfg, fps), strict=True):
         seen = out[i]
         streak = seen.streak + 1 if shows else 0
-        held = cfg.hold_frames if streak >= cfg.promote_frames else max(seen.held - 1, 0)
+        if streak >= cfg.promote_frames:
+            held = cfg.hold_frames
+        elif len(seen.samples) < cfg.min_frames:  # watched afresh: it cannot be judged yet
+            held = max(seen.held - 1, 0)
+        else:  # judged again, and no longer looming or drifting
+            held = 0
         out[i] = replace(seen, streak=streak, held=held)
     detections = [
         k if not isinstance(k, int) else _detection(out[k])

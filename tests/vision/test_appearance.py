@@ -194,3 +194,15 @@ def test_a_detection_stays_one_for_hold_frames_when_the_camera_starts_rolling() 
     dropped = _run(150, at_centre, grow, ego=banking, cfg=CFG.model_copy(update={"hold_frames": 0}))
     assert 59 in dropped
     assert [k for k in dropped if k > first_reset] == []
+
+
+def test_a_detection_that_stops_looming_ends_as_without_the_hold() -> None:
+    """The hold is for a spot watched afresh, which cannot be judged yet: one still watched
+    and judged no longer looming ends as it would without the hold (false alarms do not
+    linger)."""
+    grow = lambda k: 5.0 * math.exp(0.6 * min(k, 60) / 30)  # noqa: E731 - grows, then holds
+    at = lambda k: (100.0, 60.0)  # noqa: E731
+    frames = _run(150, at, grow)
+    assert 59 in frames
+    assert max(frames) < 60 + CFG.history_frames
+    assert frames == _run(150, at, grow, cfg=CFG.model_copy(update={"hold_frames": 0}))
