@@ -390,5 +390,13 @@ def load_config(path: str | Path | None, environ: Mapping[str, str] | None = Non
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(source, [("<toml>", None, f"not valid TOML: {exc}")]) from None
+    return config_from_mapping(with_env_overrides(data, environ), source)
+
+
+def with_env_overrides(
+    data: Mapping[str, Any], environ: Mapping[str, str] | None = None
+) -> dict[str, Any]:
+    """``data`` (a parsed TOML mapping) with the ``SIDESTEP_<SECTION>__<KEY>`` overrides of
+    ``environ`` (None: the process's environment) laid over it."""
     overrides = _env_overrides(os.environ if environ is None else environ)
-    return config_from_mapping(_merge(data, overrides), source)
+    return _merge(dict(data), overrides)

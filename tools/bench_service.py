@@ -32,6 +32,8 @@ Measured over the window only (not start-up):
 ``healthz_ms_p99``, which is the max-rate phase's (the loop's responsiveness under the heaviest
 load); both phases in full under ``phases``, with the targets and whether each was met.
 Other processes on the machine change every figure: ``load_avg_start`` records the load.
+The service's ``SIDESTEP_<SECTION>__<KEY>`` environment overrides apply here too, e.g.
+``SIDESTEP_VISION__APPEARANCE__ENABLED=false`` for the service without the appearance cue.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -56,7 +58,13 @@ import numpy as np
 from service.app import App, CameraEvents, ScriptedFlight, TelemetryView, open_default_camera
 from service.camera.sources import FrameSource
 from service.camera.synthetic import SyntheticSource
-from service.config import CameraConfig, Config, LoggingConfig, config_from_mapping
+from service.config import (
+    CameraConfig,
+    Config,
+    LoggingConfig,
+    config_from_mapping,
+    with_env_overrides,
+)
 from service.health import Metrics
 from service.logs import configure_logging
 from service.messages import Frame
@@ -350,17 +358,24 @@ async def run_phase(name: str, cfg: Config, seconds: float) -> dict[str, Any]:
     return result
 
 
-def bench_config(width: int, height: int, fps: float, threads: int | None = None) -> Config:
-    return config_from_mapping(
-        {
-            **({"vision": {"threads": threads}} if threads is not None else {}),
-            "camera": {"source": "synthetic", "width": width, "height": height, "fps": fps},
-            "vehicle": {"url": "none"},
-            "health": {"port": 0},
-            "logging": {"level": "warning"},
-        },
-        source="bench_service",
-    )
+def bench_config(
+    width: int,
+    height: int,
+    fps: float,
+    threads: int | None = None,
+    environ: Mapping[str, str] | None = None,
+) -> Config:
+    """The benchmark's configuration: the defaults, its camera, no vehicle, and the
+    ``SIDESTEP_<SECTION>__<KEY>`` overrides of ``environ`` (None: this process's) over them,
+    as the service takes them (e.g. ``SIDESTEP_VISION__APPEARANCE__ENABLED=false``)."""
+    base = {
+        **({"vision": {"threads": threads}} if threads is not None else {}),
+        "camera": {"source": "synthetic", "width": width, "height": height, "fps": fps},
+        "vehicle": {"url": "none"},
+        "health": {"port": 0},
+        "logging": {"level": "warning"},
+    }
+    return config_from_mapping(with_env_overrides(base, environ), source="bench_service")
 
 
 def _run_child(phase: str, args: argparse.Namespace) -> dict[str, Any]:
