@@ -392,8 +392,7 @@ def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> lis
     ego_slower = (s_ego < s_img) | ((s_ego == s_img) & (t_ego < t_img))
     slope = np.where(ego_slower, s_ego, s_img)
     tstat = np.where(ego_slower, t_ego, t_img)
-    looms = (n >= cfg.min_frames) & (slope * fps >= cfg.min_growth_per_s)
-    looms &= tstat >= cfg.min_growth_t
+    looms = (slope * fps >= cfg.min_growth_per_s) & (tstat >= cfg.min_growth_t)
     out = []
     for w, loom in zip(ws, looms.tolist(), strict=True):
         drift = min(math.dist(w.center, w.anchor), math.dist(w.center, w.origin))
@@ -460,8 +459,9 @@ def watch(
             # blurred, interpolated and seen through a changing perspective. Turned by the
             # camera's roll: its extent along the line changes with its angle to it. Either
             # reads as growth: watch it afresh.
-            # A spot that was a detection stays one for ``hold_frames``: the turn is often
-            # our own sidestep from it, and it must not vanish from the threat assessment then.
+            # A spot that was a detection stays one for up to ``hold_frames`` sightings, until
+            # it can be judged again: the turn is often our own sidestep from it, and it must
+            # not vanish from the threat assessment then.
             fresh = replace(_first_sighting(old.watch_id, c), held=max(w.held - 1, 0))
             out.append(fresh)
             if fresh.held > 0:
@@ -491,11 +491,12 @@ def watch(
         else:  # judged again, and no longer looming or drifting
             held = 0
         out[i] = replace(seen, streak=streak, held=held)
-    detections = [
-        k if not isinstance(k, int) else _detection(out[k])
-        for k in slots
-        if not isinstance(k, int) or out[k].streak >= cfg.promote_frames or out[k].held > 0
-    ]
+    detections: list[Detection] = []
+    for k in slots:
+        if not isinstance(k, int):
+            detections.append(k)
+        elif out[k].streak >= cfg.promote_frames or out[k].held > 0:
+            detections.append(_detection(out[k]))
     next_id = state.next_id
     taken = set(matched.values())
     for ci, c in enumerate(candidates):
