@@ -2,6 +2,7 @@
 collision courses; minimum separation, mission completion, commands and their bounds.
 
     python -m tools.encounter --n 50 --seed 1 [--no-avoid] [--json] [--vehicle URL] [--speedup X]
+                              [--keep-recordings DIR]
 
 Each encounter starts a simulated PX4 vehicle on free loopback ports (or uses the external
 autopilot at ``--vehicle``, e.g. PX4 SITL), uploads a mission, arms and takes off as a test
@@ -10,7 +11,9 @@ camera rendered from the vehicle's pose; one intruder per encounter flies a rand
 geometry timed to pass inside the safety radius if nothing is done. ``--no-avoid`` runs the
 same encounters with the service in dry run, to show that they are threats. Everything judged
 comes from recorded data: separation from the vehicle's truth (or telemetry), commands from the
-vehicle adapter's command log. See ``service.sim.encounter``.
+vehicle adapter's command log. See ``service.sim.encounter``. ``--keep-recordings DIR`` keeps
+the service's flight recording of each encounter (detections, tracks, telemetry, state changes,
+commands) in ``DIR/encounter-SEED-INDEX``, to replay what it saw and decided.
 """
 
 from __future__ import annotations
@@ -94,6 +97,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", type=Path, default=None, help="also write one JSON line per encounter here"
     )
     parser.add_argument(
+        "--keep-recordings",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="keep each encounter's flight recording in DIR/encounter-SEED-INDEX",
+    )
+    parser.add_argument(
         "--timeout",
         type=positive_number("number of seconds"),
         default=240.0,
@@ -161,6 +171,7 @@ async def run_all(cfg: Config, args: argparse.Namespace, progress: bool) -> list
         speedup=args.speedup,
         timeout_s=args.timeout,
         sim_seed=args.seed & 0x7FFFFFFF,
+        keep_recordings=None if args.keep_recordings is None else str(args.keep_recordings),
     )
     results: list[EncounterResult] = []
     out_file = args.out.open("w", encoding="utf-8") if args.out is not None else None

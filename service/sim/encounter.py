@@ -33,8 +33,9 @@ import socket
 import tempfile
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import AsyncIterator, Callable, Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Final, Literal
 
 import numpy as np
@@ -1018,6 +1019,9 @@ class RunOptions:
     speedup: float = 1.0  # the simulated vehicle's (ignored for an external autopilot)
     timeout_s: float = 240.0  # wall seconds for the whole encounter
     sim_seed: int = 0
+    # Keep the service's flight recording in <this>/encounter-<seed>-<index> (None: a temporary
+    # directory, removed after judging): to replay what it saw and decided.
+    keep_recordings: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -1218,7 +1222,7 @@ async def run_encounter(
     from service.recorder import read_records  # noqa: PLC0415 - see _Run.fly
 
     run = _Run(spec, cfg, options or RunOptions(), world)
-    with tempfile.TemporaryDirectory(prefix="sidestep-encounter-") as recording_dir:
+    with _recording_dir(run.opts.keep_recordings, spec) as recording_dir:
         try:
             await run.fly(recording_dir)
         except Exception as exc:  # every failure is reported in the result
@@ -1226,6 +1230,24 @@ async def run_encounter(
         with contextlib.suppress(Exception):
             run.records = list(read_records(recording_dir))
     return run.judge()
+
+
+@contextlib.contextmanager
+def _recording_dir(keep: str | None, spec: EncounterSpec) -> Iterator[str]:
+    """Where the service records this encounter: a temporary directory, or ``keep``'s
+    ``encounter-<seed>-<index>`` (emptied of an earlier run's recording first, which would
+    otherwise be read as part of this one)."""
+    if keep is None:
+        with tempfile.TemporaryDirectory(prefix="sidestep-encounter-") as tmp:
+            yield tmp
+        return
+    from service.recorder import recording_files  # noqa: PLC0415 - see _Run.fly
+
+    path = Path(keep) / f"encounter-{spec.seed}-{spec.index}"
+    path.mkdir(parents=True, exist_ok=True)
+    for old in recording_files(path):
+        old.unlink()
+    yield str(path)
 
 
 class _Run:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import pytest
 from service.config import CameraConfig, Config, DecisionConfig
 from service.decision.geometry import CameraModel, ned_to_body
 from service.messages import Command, CommandKind
+from service.recorder import read_records
 from service.sim.encounter import (
     GEOMETRIES,
     MAX_MISS_FRACTION,
@@ -311,7 +313,7 @@ CLOSED_LOOP_INDEX = 4
 
 
 @pytest.mark.timeout(120)
-async def test_closed_loop_encounter_keeps_separation() -> None:
+async def test_closed_loop_encounter_keeps_separation(tmp_path: Path) -> None:
     """One short encounter, the service active against the simulated vehicle over MAVLink: the
     mission completes, no recorded command breaks the configured bounds, and the separation
     stays at or above the safety radius."""
@@ -319,7 +321,9 @@ async def test_closed_loop_encounter_keeps_separation() -> None:
     spec = make_encounter(CLOSED_LOOP_SEED, CLOSED_LOOP_INDEX, compact=True)
     assert spec.geometry == "descending"
     assert spec.nominal_closest_approach()[1] < cfg.decision.safety_radius_m
-    result = await run_encounter(spec, cfg, RunOptions(timeout_s=100.0), world=World(0))
+    kept = tmp_path / "recordings"
+    options = RunOptions(timeout_s=100.0, keep_recordings=str(kept))
+    result = await run_encounter(spec, cfg, options, world=World(0))
     assert result.error is None
     assert result.intruder_appeared
     assert result.frames > 0.5 * cfg.camera.fps * result.duration_s  # it kept up with the camera
@@ -328,3 +332,6 @@ async def test_closed_loop_encounter_keeps_separation() -> None:
     assert result.min_separation_m is not None
     assert result.detection["intruder_threat"], "the intruder was never confirmed as a threat"
     assert result.min_separation_m >= cfg.decision.safety_radius_m, result.as_json()["timeline"]
+    # The recording was kept where asked, and it holds what the judge read.
+    records = list(read_records(kept / f"encounter-{spec.seed}-{spec.index}"))
+    assert {"tracks", "telemetry", "state", "command"} <= {r.get("type") for r in records}
