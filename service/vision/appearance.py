@@ -229,10 +229,13 @@ def _grow(
     )
     label = int(labels[y - wy0, x - wx0])
     bx, by, bw, bh = (int(v) for v in stats[label, :4])
+    if bx == 0 or by == 0 or bx + bw == r.shape[1] or by + bh == r.shape[0]:
+        return None
+    aspect = cfg.max_aspect
+    if bw > aspect * bh + 1 or bh > aspect * bw + 1:
+        return None
     own_all = (labels == label).astype(np.uint8)
-    contrast = _spot_contrast(
-        resp, which, r, own_all, box=(bx, by, bw, bh), origin=(wx0, wy0), cfg=cfg
-    )
+    contrast = _spot_contrast(resp, which, r, own_all, origin=(wx0, wy0), cfg=cfg)
     if contrast is None:
         return None
     (cx, cy), area, span = _size(r, own_all, contrast)
@@ -247,18 +250,12 @@ def _spot_contrast(
     r: F32,
     own: NDArray[np.uint8],
     *,
-    box: tuple[int, int, int, int],
     origin: tuple[int, int],
     cfg: AppearanceConfig,
 ) -> float | None:
-    """The contrast of a component ``own`` (its ``box``) of the window ``r`` of the response
-    (its corner at ``origin`` in the working image); None when it fails a test of ``_grow``."""
-    bx, by, bw, bh = box
-    if bx == 0 or by == 0 or bx + bw == r.shape[1] or by + bh == r.shape[0]:
-        return None
-    aspect = cfg.max_aspect
-    if bw > aspect * bh + 1 or bh > aspect * bw + 1:
-        return None
+    """The contrast of a component ``own`` of the window ``r`` of the response (its corner at
+    ``origin`` in the working image); None when it is an edge's notch or lies in texture (the
+    last tests of ``_grow``)."""
     inside = own > 0
     contrast = max(_quantile(r[inside]), 1e-6)
     (wx0, wy0), (wh, ww) = origin, r.shape

@@ -344,11 +344,13 @@ def _measured_by_spot(det: Detection, candidates: tuple[Candidate, ...]) -> Dete
     one measure, whichever cue sees the object, keeps its growth rate from jumping. Where the
     extent did measure the object, its measure stands: over a multicopter's or an overtaken
     flyer's approach it grows more steadily than the spot's, which the line top-hat clips."""
+    if det.span_px > 0.0:
+        return det
     x, y, bw, bh = det.bbox_px
     inside = [
         c for c in candidates if x <= c.center_px[0] < x + bw and y <= c.center_px[1] < y + bh
     ]
-    if len(inside) != 1 or det.span_px > 0.0:
+    if len(inside) != 1:
         return det
     (c,) = inside
     return replace(
