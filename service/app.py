@@ -24,7 +24,6 @@ from collections.abc import Callable, Coroutine, Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
-import cv2
 import structlog
 
 from service import __version__
@@ -40,6 +39,7 @@ from service.health import HealthServer, Metrics, ServiceStatus
 from service.logs import configure_logging
 from service.messages import Command, CommandKind, FlowField, Frame, Telemetry, Tracks
 from service.recorder import FlightRecorder
+from service.runtime import reuse_freed_memory, set_opencv_threads
 from service.sdnotify import Notifier, watchdog_loop
 from service.sim.scene import CameraPose, Intruder
 from service.stages import act, capture, decide, flow, perceive
@@ -181,12 +181,6 @@ def open_default_camera(
     return open_camera(cfg, on_event=on_event)
 
 
-def set_opencv_threads(threads: int) -> None:
-    """OpenCV's worker threads for the process: ``threads``, or its default (one per core) for 0
-    (OpenCV's own 0 would mean "none": a negative number restores its default)."""
-    cv2.setNumThreads(threads if threads > 0 else -1)
-
-
 def build_vehicle(cfg: VehicleConfig, *, dry_run: bool) -> Vehicle:
     """The vehicle adapter: none, MAVSDK, or MAVSDK read-only behind the dry run."""
     if cfg.url == "none":
@@ -298,6 +292,8 @@ class App:
         self._loop = asyncio.get_running_loop()
         cfg = self.cfg
         set_opencv_threads(cfg.vision.threads)
+        if cfg.vision.reuse_memory:
+            reuse_freed_memory()
         log.info(
             "starting",
             version=__version__,

@@ -169,6 +169,10 @@ class VisionConfig(_Section):
     # computer's few cores, one thread costs least: a pool's hand-offs and spinning cost more
     # CPU than the small images' parallelism saves.
     threads: int = Field(1, ge=0, le=64)
+    # Keep freed frame buffers for the next frame (glibc's allocator) instead of touching fresh
+    # pages every frame: offline (`sidestep detect`, tools.evaluate) a quarter less time a
+    # frame; in the service, paced at 30 FPS, within the machine's noise.
+    reuse_memory: bool = True
     prefilter: PrefilterConfig = PrefilterConfig()
     flow: FlowConfig = FlowConfig()
     egomotion: EgoMotionConfig = EgoMotionConfig()

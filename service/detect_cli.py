@@ -20,6 +20,7 @@ from tqdm import tqdm
 from service.camera.offline import open_input
 from service.config import load_config
 from service.messages import Tracks
+from service.runtime import reuse_freed_memory
 from service.vision.pipeline import Pipeline
 
 
@@ -68,6 +69,8 @@ def write_records(records: Iterable[dict[str, Any]], out: TextIO) -> int:
 def main(args: argparse.Namespace) -> int:
     cv2.setNumThreads(max(1, args.threads))
     cfg = load_config(args.config)
+    if cfg.vision.reuse_memory:
+        reuse_freed_memory()
     if args.fps <= 0:
         raise ValueError(f"--fps: must be positive, got {args.fps}")
     source = open_input(args.input, fps=args.fps)

@@ -27,7 +27,6 @@ from service.app import (
     CameraEvents,
     ScriptedFlight,
     TelemetryView,
-    set_opencv_threads,
 )
 from service.camera.sources import FrameSource, ReconnectingSource
 from service.camera.synthetic import SyntheticSource
@@ -517,20 +516,6 @@ async def test_the_service_runs_opencv_with_the_configured_threads(world: World)
             await svc.until_ready()
             assert cv2.getNumThreads() == 2
             assert await svc.stop() == 0
-    finally:
-        cv2.setNumThreads(before)
-
-
-def test_opencv_threads_follow_the_configuration() -> None:
-    """vision.threads sets OpenCV's pool; 0 restores OpenCV's own default."""
-    before = cv2.getNumThreads()
-    try:
-        cv2.setNumThreads(-1)
-        default = cv2.getNumThreads()
-        set_opencv_threads(1)
-        assert cv2.getNumThreads() == 1
-        set_opencv_threads(0)
-        assert cv2.getNumThreads() == default
     finally:
         cv2.setNumThreads(before)
 

@@ -51,6 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.config import FlowConfig, PrefilterConfig
+from service.runtime import reuse_freed_memory
 from service.sim.suite import EGO_MOTIONS, SCENES, flow_pair
 from service.vision.blockflow import block_centers, block_flow
 from service.vision.prefilter import prefilter, working_shape
@@ -298,6 +299,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("bench_flow: --seeds, --pairs and --repeats must be >= 1", file=sys.stderr)
         return 2
     cv2.setNumThreads(1)
+    reuse_freed_memory()  # as the service runs; OpenCV's own buffers are kept for reuse too
     pre, flow = PrefilterConfig(), FlowConfig()
     runners = make_runners(pre, flow)
     out: dict[str, Any] = {"resolution": {}}

@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from service.config import Config, DetectConfig, VisionConfig, load_config
 from service.messages import FlowField, Tracks
+from service.runtime import reuse_freed_memory
 from service.vision.pipeline import FlowEstimator, Perceiver
 
 MATCH_MARGIN_PX = 8
@@ -516,6 +517,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         print(exc, file=sys.stderr)
         return 78
+    if cfg.vision.reuse_memory:
+        reuse_freed_memory()  # as the service runs: the pipeline's speed is the service's
     if args.suite == "real":
         if not args.data.is_dir():
             print(
