@@ -101,6 +101,10 @@ class DetectConfig(_Section):
     border_blocks: int = Field(2, ge=0)  # rings of blocks along the edge that border_ratio covers
     change_ratio: float = Field(3.0, ge=0.0)  # compensated difference vs the local one (0: off)
     max_area_fraction: float = Field(0.25, gt=0.0, le=1.0)  # larger blobs are a bad ego fit
+    # Without a valid ego-motion, each patch of trusted blocks is taken against the median
+    # residual of the trusted blocks outside it, where there are enough (off: against the held
+    # or no motion alone).
+    against_rest: bool = True
     # Centre, box and size from the object's own pixels where it stands out from a plain
     # background (see service/vision/extent.py); off: from its blocks.
     extent: bool = True

@@ -43,6 +43,9 @@ _RING_DR, _RING_DC = (
     )
 )
 _CENTRE_FLOOR = 0.5  # of the threshold: blocks below it do not pull an object's centre
+# Without a valid ego-motion: a patch of trusted blocks moves against the median residual of the
+# trusted blocks outside it, if there are at least this many.
+_REST_MIN_BLOCKS = 8
 
 
 @dataclass(frozen=True, slots=True)
@@ -223,6 +226,8 @@ def detect(
     trusted = (weight >= cfg.min_weight) & _in_view(flow, res, gx, gy)
     near = _focus_mask(focus, gx, gy) if focus else np.zeros(weight.shape, bool)
     scale = np.clip(weight / cfg.full_weight, 0.0, 1.0)
+    if not ego.valid and cfg.against_rest:
+        res = _against_the_rest(res, trusted)
     plain = res.speed * scale
     tested = plain if tensor is None else _aperture_speed(res, tensor, cfg.aperture_floor) * scale
     state = _update_stats(tested[trusted & ~near], cfg, state)
@@ -255,6 +260,31 @@ def detect(
         return (), threshold, state, res
     excess = np.maximum(tested, np.where(significant & ~(tested > local), plain, 0.0)) / local
     return _objects(flow, res, significant, excess, gx=gx, gy=gy), threshold, state, res
+
+
+def _against_the_rest(res: Residual, trusted: NDArray[np.bool_]) -> Residual:
+    """The residual where the ego-motion could not be fitted, each patch of trusted blocks
+    (8-connected, one block's gap bridged) taken against the median residual of the trusted
+    blocks outside it, where at least ``_REST_MIN_BLOCKS`` are; else as it is.
+
+    The residual is then against a held or no motion. A sparse textured background (wisps of
+    cloud under a pan: too few blocks, and too noisy, for a fit) would be all "objects"; taken
+    against the rest of it, it keeps still, and an object moves by what it moves against it.
+    A lone object on blank sky has no rest and keeps its residual."""
+    if int(trusted.sum()) <= _REST_MIN_BLOCKS:
+        return res
+    joined = cv2.dilate(trusted.astype(np.uint8), np.ones((3, 3), np.uint8))
+    count, labels = cv2.connectedComponents(joined, connectivity=8)
+    patch = np.where(trusted, labels, 0)
+    ru, rv = res.u.copy(), res.v.copy()
+    for label in range(1, count):
+        own = patch == label
+        rest = trusted & ~own
+        if int(rest.sum()) < _REST_MIN_BLOCKS:
+            continue
+        ru[own] -= np.float32(np.median(res.u[rest]))
+        rv[own] -= np.float32(np.median(res.v[rest]))
+    return Residual(ru, rv, np.hypot(ru, rv).astype(np.float32))
 
 
 def _objects(

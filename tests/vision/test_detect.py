@@ -216,3 +216,61 @@ def test_residual_along_an_edge_is_not_significant() -> None:
     u[20, 30] += 1.5  # across its edge
     objects, _, _, _ = detect(_field(u, v, w), _identity(), cfg, _warm(cfg), tensor=tensor)
     assert [o.center_px for o in objects] == [pytest.approx((487.5, 327.5), abs=1.0)]
+
+
+def _wisps_under_a_pan() -> tuple[F32, F32, F32]:
+    """A frame the ego-motion could not be fitted to: 40 scattered wisps of cloud (trusted
+    blocks) that the camera's pan moves by -8 +- 0.6 px/frame, the rest blank sky, and a
+    2x2-block object moving at -4 px/frame: 4 px/frame against the cloud."""
+    rng = np.random.default_rng(3)
+    u = np.zeros((30, 40), np.float32)
+    v = np.zeros_like(u)
+    w = np.zeros_like(u)
+    cells = rng.choice(30 * 40, size=40, replace=False)
+    r, c = np.divmod(cells, 40)
+    away = (np.abs(r - 15) > 3) | (np.abs(c - 20) > 3)  # none next to the object
+    r, c = r[away], c[away]
+    u[r, c] = -8.0 + rng.normal(0.0, 0.6, r.size)
+    v[r, c] = rng.normal(0.0, 0.6, r.size)
+    w[r, c] = 0.8
+    u[14:16, 19:21], w[14:16, 19:21] = -4.0, 0.8
+    return u, v, w
+
+
+def test_without_an_ego_fit_the_object_moves_against_the_rest() -> None:
+    """Ego-motion not fitted (identity, not valid): against no motion every wisp of cloud
+    "moves" (faster than the object); against the trusted blocks outside its own patch, only
+    the object does."""
+    field = _field(*_wisps_under_a_pan())
+    state = DetectorState()
+    for _ in range(10):
+        objects, _, state, _ = detect(field, no_motion(), DetectConfig(), state)
+        (obj,) = objects
+        assert obj.center_px == pytest.approx((319.5, 239.5), abs=4.0)
+        # Its velocity is against the cloud's: -4 - (-8) px/frame.
+        assert obj.velocity_px_per_frame[0] == pytest.approx(4.0, abs=0.5)
+    # Off: the wisps are detections until the statistics take the pan's speed for noise;
+    # then the object, slower than the pan, is lost too.
+    state, wisps = DetectorState(), 0
+    for _ in range(10):
+        objects, _, state, _ = detect(field, no_motion(), DetectConfig(against_rest=False), state)
+        wisps += sum(o.center_px != pytest.approx((319.5, 239.5), abs=16.0) for o in objects)
+    assert wisps > 20
+    assert objects == ()
+
+
+def test_without_an_ego_fit_a_lone_object_on_blank_sky_stays() -> None:
+    """With too few trusted blocks besides the object there is no rest to take the
+    background's motion from: the object is detected against no motion, as before."""
+    u = np.zeros((30, 40), np.float32)
+    v = np.zeros_like(u)
+    w = np.zeros_like(u)
+    u[14:16, 19:21], w[14:16, 19:21] = -4.0, 0.8
+    u[2, 2], w[2, 2] = -8.0, 0.8  # one wisp: fewer than a rest needs
+    cfg = DetectConfig()
+    state = DetectorState()
+    for _ in range(10):
+        objects, _, state, _ = detect(_field(u, v, w), no_motion(), cfg, state)
+        assert [o.velocity_px_per_frame[0] for o in objects if o.area_blocks == 4] == [
+            pytest.approx(-4.0, abs=0.1)
+        ]
