@@ -68,6 +68,7 @@ _MIN_UPRIGHT = 0.3  # a spot's response to the vertical line: at least this of i
 _RING_PX = 3  # the ring around a spot that must be plain: this wide, one pixel out
 _RING_QUANTILE = 0.75  # ... this quantile of its response
 _CELL_PX = 8  # the mean response around a seed is taken on a grid of cells this wide
+_RECENT_GROWTH = 0.25  # of min_growth_per_s: the least a looming spot's recent half grows by
 
 
 @dataclass(frozen=True, slots=True)
@@ -370,12 +371,22 @@ def _growth(t: F64, v: F64, n: F64) -> tuple[F64, F64]:
     return np.where(ok, slope, 0.0), np.where(ok, slope / se, 0.0)
 
 
+def _recent_half(t: F64, v: F64, n: F64) -> tuple[F64, F64, F64]:
+    """Per row, the most recent half (rounded down) of the first ``n`` entries, moved to the
+    front (the rest is padding), and how many that is."""
+    half = np.floor(n / 2)
+    cols = np.arange(t.shape[1])[None, :]
+    idx = np.minimum((n - half)[:, None] + cols, t.shape[1] - 1).astype(np.intp)
+    return np.take_along_axis(t, idx, axis=1), np.take_along_axis(v, idx, axis=1), half
+
+
 def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> list[bool]:
     """Which of these sightings meet a promotion test: looming or drift against the background.
 
     Looming is judged against the ego-motion and against the image itself: the ego-motion is
     the ground's, and it mispredicts what is as far as the sky (clouds neither shrink nor
-    drift); the slower of the two counts, with its t-statistic. All of them at once."""
+    drift); the slower of the two counts, with its t-statistic, and it must still be growing
+    over the recent half of the samples. All of them at once."""
     if not ws:
         return []
     n = np.array([len(w.samples) for w in ws], np.float64)
@@ -390,6 +401,12 @@ def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> lis
     slope = np.where(ego_slower, s_ego, s_img)
     tstat = np.where(ego_slower, t_ego, t_img)
     looms = (slope * fps >= cfg.min_growth_per_s) & (tstat >= cfg.min_growth_t)
+    # Looming goes on: the recent half of the samples grows too, by _RECENT_GROWTH of the
+    # rate at least. A size that stepped up once (a far spot on the horizon merging with its
+    # neighbour) and holds fits a rising line as well, until the step leaves the window.
+    judged = np.where(ego_slower[:, None], log_span - background, log_span)
+    recent, _ = _growth(*_recent_half(frame, judged, n))
+    looms &= recent * fps >= _RECENT_GROWTH * cfg.min_growth_per_s
     out = []
     for w, loom in zip(ws, looms.tolist(), strict=True):
         drift = min(math.dist(w.center, w.anchor), math.dist(w.center, w.origin))

@@ -126,6 +126,26 @@ def test_a_looming_spot_is_promoted_after_min_frames_and_stays() -> None:
     assert len(frames) >= 0.8 * (90 - frames[0])  # a detection while it goes on looming
 
 
+def test_a_spot_whose_size_stepped_up_once_is_not_looming() -> None:
+    """A far spot on the horizon whose measured size steps from 5.5 to 8.3 px once (merging
+    with a neighbour, as in the real clip V_DRONE_032) and then holds fits a rising line over
+    its window; it is not promoted while the recent half of its samples is flat, and not
+    after the step leaves the window either. A spot that rises as much, steadily, is."""
+    rng = np.random.default_rng(2)
+    noise = rng.normal(0.0, 0.02, 120)
+
+    def stepped(k: int) -> float:
+        return (5.5 if k < 60 else 8.3) * math.exp(noise[k])
+
+    frames = _run(120, lambda k: (100.0, 60.0), stepped)
+    half = CFG.history_frames // 2
+    # Only while the step is still inside the recent half, if at all.
+    assert all(60 <= k < 60 + half for k in frames), frames
+    rise = math.log(8.3 / 5.5) / CFG.history_frames  # the same rise, spread over the window
+    steady = _run(120, lambda k: (100.0, 60.0), lambda k: 5.5 * math.exp(rise * k + noise[k]))
+    assert len(steady) > 60
+
+
 def test_a_spot_drifting_against_the_background_is_promoted() -> None:
     frames = _run(60, lambda k: (100.0 + 0.5 * k, 60.0), lambda k: 5.0)
     first = CFG.min_frames - 1 + CFG.promote_frames - 1  # the first frame both allow
