@@ -25,15 +25,14 @@ the frame's edge. The ``max_candidates`` components with the highest ratio are k
 frame reduced ``pyramid_level`` times.
 
 Candidate tracks: candidates are associated nearest-first inside a gate around where the
-ego-motion carries each track. Per track, the log of its span against the background's own
-log expansion there (the ego-motion's local scale), and its position against where the
-background at its first sighting has gone. Promoted when, over at least ``min_frames``
-sightings, the log span has grown by a slope of ``min_growth_per_s`` or more with a
-t-statistic of ``min_growth_t`` (and still grows over the recent half of the sightings: a
-size that stepped up once and holds is no approach), or the position has drifted by
-``min_residual_px_per_frame`` on average; both against the ego-motion and against the image
-itself (the ego-motion is the ground's: it has the sky shrink and drift in forward flight,
-where clouds do neither); at
+ego-motion carries each track. Per track, the log of its span against the background's own log
+expansion there (the ego-motion's local scale), and its position against where the background
+at its first sighting has gone. Promoted when, over at least ``min_frames`` sightings, the log
+span has grown by a slope of ``min_growth_per_s`` or more with a t-statistic of
+``min_growth_t`` (and still grows over the recent half of the sightings: a size that stepped up
+once and holds is no approach), or the position has drifted by ``min_residual_px_per_frame`` on
+average; both against the ego-motion and against the image itself (the ego-motion is the
+ground's: it has the sky shrink and drift in forward flight, where clouds do neither); at
 ``promote_frames`` sightings in a row (one chance excursion of a noisy size is not looming),
 and for as long as it goes on doing so: a spot is a detection only while it shows itself. A
 spot that sweeps across the image faster than ``max_sweep_px_per_frame`` (the camera turns), or
