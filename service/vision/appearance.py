@@ -396,8 +396,9 @@ def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> lis
     for i, w in enumerate(ws):
         rows[i, : len(w.samples)] = w.samples
     frame, log_span, background = rows[..., 0], rows[..., 1], rows[..., 2]
+    against_ego = log_span - background
     s_img, t_img = _growth(frame, log_span, n)
-    s_ego, t_ego = _growth(frame, log_span - background, n)
+    s_ego, t_ego = _growth(frame, against_ego, n)
     ego_slower = (s_ego < s_img) | ((s_ego == s_img) & (t_ego < t_img))
     slope = np.where(ego_slower, s_ego, s_img)
     tstat = np.where(ego_slower, t_ego, t_img)
@@ -405,7 +406,7 @@ def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> lis
     # Looming goes on: the recent half of the samples grows too, by _RECENT_GROWTH of the
     # rate at least. A size that stepped up once (a far spot on the horizon merging with its
     # neighbour) and holds fits a rising line as well, until the step leaves the window.
-    judged = np.where(ego_slower[:, None], log_span - background, log_span)
+    judged = np.where(ego_slower[:, None], against_ego, log_span)
     recent, _ = _growth(*_recent_half(frame, judged, n))
     looms &= recent * fps >= _RECENT_GROWTH * cfg.min_growth_per_s
     out = []
