@@ -39,7 +39,7 @@ from service.health import HealthServer, Metrics, ServiceStatus
 from service.logs import configure_logging
 from service.messages import Command, CommandKind, FlowField, Frame, Telemetry, Tracks
 from service.recorder import FlightRecorder
-from service.runtime import reuse_freed_memory, set_opencv_threads
+from service.runtime import set_up_frame_path
 from service.sdnotify import Notifier, watchdog_loop
 from service.sim.scene import CameraPose, Intruder
 from service.stages import act, capture, decide, flow, perceive
@@ -291,9 +291,7 @@ class App:
         """
         self._loop = asyncio.get_running_loop()
         cfg = self.cfg
-        set_opencv_threads(cfg.vision.threads)
-        if cfg.vision.reuse_memory:
-            reuse_freed_memory()
+        set_up_frame_path(cfg.vision.threads, reuse_memory=cfg.vision.reuse_memory)
         log.info(
             "starting",
             version=__version__,

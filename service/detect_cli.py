@@ -14,13 +14,12 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, TextIO
 
-import cv2
 from tqdm import tqdm
 
 from service.camera.offline import open_input
 from service.config import load_config
 from service.messages import Tracks
-from service.runtime import reuse_freed_memory
+from service.runtime import set_up_frame_path
 from service.vision.pipeline import Pipeline
 
 
@@ -67,10 +66,8 @@ def write_records(records: Iterable[dict[str, Any]], out: TextIO) -> int:
 
 
 def main(args: argparse.Namespace) -> int:
-    cv2.setNumThreads(max(1, args.threads))
     cfg = load_config(args.config)
-    if cfg.vision.reuse_memory:
-        reuse_freed_memory()
+    set_up_frame_path(max(1, args.threads), reuse_memory=cfg.vision.reuse_memory)
     if args.fps <= 0:
         raise ValueError(f"--fps: must be positive, got {args.fps}")
     source = open_input(args.input, fps=args.fps)

@@ -28,6 +28,14 @@ def set_opencv_threads(threads: int) -> None:
     cv2.setNumThreads(threads if threads > 0 else -1)
 
 
+def set_up_frame_path(threads: int, *, reuse_memory: bool) -> None:
+    """Both settings, as a process that runs the frame path starts: OpenCV's ``threads``
+    (``set_opencv_threads``) and, if ``reuse_memory``, the allocator's (``reuse_freed_memory``)."""
+    set_opencv_threads(threads)
+    if reuse_memory:
+        reuse_freed_memory()
+
+
 @functools.cache
 def reuse_freed_memory() -> bool:
     """Have the C allocator keep freed buffers for the next frame (glibc; elsewhere a no-op).

@@ -10,7 +10,7 @@ import textwrap
 import cv2
 import pytest
 
-from service.runtime import set_opencv_threads
+from service.runtime import set_opencv_threads, set_up_frame_path
 
 
 def test_opencv_threads_follow_the_configuration() -> None:
@@ -23,6 +23,15 @@ def test_opencv_threads_follow_the_configuration() -> None:
         assert cv2.getNumThreads() == 1
         set_opencv_threads(0)
         assert cv2.getNumThreads() == default
+    finally:
+        cv2.setNumThreads(before)
+
+
+def test_the_frame_path_set_up_sets_opencvs_threads() -> None:
+    before = cv2.getNumThreads()
+    try:
+        set_up_frame_path(1, reuse_memory=False)
+        assert cv2.getNumThreads() == 1
     finally:
         cv2.setNumThreads(before)
 

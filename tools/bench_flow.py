@@ -51,7 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.config import FlowConfig, PrefilterConfig
-from service.runtime import reuse_freed_memory
+from service.runtime import set_up_frame_path
 from service.sim.suite import EGO_MOTIONS, SCENES, flow_pair
 from service.vision.blockflow import block_centers, block_flow
 from service.vision.prefilter import prefilter, working_shape
@@ -298,8 +298,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.seeds < 1 or args.repeats < 1 or (args.pairs is not None and args.pairs < 1):
         print("bench_flow: --seeds, --pairs and --repeats must be >= 1", file=sys.stderr)
         return 2
-    cv2.setNumThreads(1)
-    reuse_freed_memory()  # as the service runs; OpenCV's own buffers are kept for reuse too
+    # As the service runs; OpenCV's own buffers are kept for reuse too.
+    set_up_frame_path(1, reuse_memory=True)
     pre, flow = PrefilterConfig(), FlowConfig()
     runners = make_runners(pre, flow)
     out: dict[str, Any] = {"resolution": {}}

@@ -40,7 +40,7 @@ from tqdm import tqdm
 
 from service.config import Config, DetectConfig, VisionConfig, load_config
 from service.messages import FlowField, Tracks
-from service.runtime import reuse_freed_memory
+from service.runtime import set_up_frame_path
 from service.vision.pipeline import FlowEstimator, Perceiver
 
 MATCH_MARGIN_PX = 8
@@ -511,14 +511,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="also print one row per sequence (the JSON always has by_sequence)",
     )
     args = parser.parse_args(argv)
-    cv2.setNumThreads(1)
     try:
         cfg = load_config(args.config)
     except ValueError as exc:
         print(exc, file=sys.stderr)
         return 78
-    if cfg.vision.reuse_memory:
-        reuse_freed_memory()  # as the service runs: the pipeline's speed is the service's
+    # One thread, and the allocator as the service runs: the pipeline's speed is the service's.
+    set_up_frame_path(1, reuse_memory=cfg.vision.reuse_memory)
     if args.suite == "real":
         if not args.data.is_dir():
             print(
