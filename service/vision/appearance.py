@@ -57,6 +57,7 @@ from numpy.typing import NDArray
 from service.config import AppearanceConfig
 from service.messages import Detection
 from service.vision.egomotion import predict
+from service.vision.numeric import inverse
 from service.vision.track import associate
 
 F32 = NDArray[np.float32]
@@ -70,6 +71,9 @@ _RING_PX = 3  # the ring around a spot that must be plain: this wide, one pixel 
 _RING_QUANTILE = 0.75  # ... this quantile of its response
 _CELL_PX = 8  # the mean response around a seed is taken on a grid of cells this wide
 _RECENT_GROWTH = 0.25  # of min_growth_per_s: the least a looming spot's recent half grows by
+_NEAR = np.ones((3, 3), np.uint8)  # a spot's own pixels and the next ones
+_RING = np.ones((2 * _RING_PX + 3,) * 2, np.uint8)  # ... and its ring
+_PAD = np.ones((2 * _PAD_PX + 1,) * 2, np.uint8)  # the pixels its size counts
 
 
 @dataclass(frozen=True, slots=True)
@@ -150,15 +154,20 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
     top = zip(ratio[best].tolist(), which_of[best].tolist(), xs[best].tolist(),
               ys[best].tolist(), around[best].tolist(), strict=True)  # fmt: skip
     found: list[Candidate] = []
+    boxes: list[tuple[int, int, int, int]] = []  # (x0, y0, x1, y1) of the spots found
     for r, which, x, y, mean in top:
         if len(found) >= cfg.max_candidates:
             break
-        if any(_inside(x, y, c.bbox_px) for c in found):
-            continue  # another maximum of a spot already found
-        floor = max(cfg.min_contrast, cfg.min_ratio * mean)
-        spot = _grow(resp, which, (x, y), floor, cfg)
-        if spot is not None:
-            found.append(replace(spot, ratio=r))
+        for x0, y0, x1, y1 in boxes:
+            if x0 <= x < x1 and y0 <= y < y1:
+                break  # another maximum of a spot already found
+        else:
+            floor = max(cfg.min_contrast, cfg.min_ratio * mean)
+            spot = _grow(resp, which, (x, y), floor, cfg, ratio=r)
+            if spot is not None:
+                found.append(spot)
+                bx, by, bw, bh = spot.bbox_px
+                boxes.append((bx, by, bx + bw, by + bh))
     return tuple(_to_input(c, level) for c in found)
 
 
@@ -174,12 +183,13 @@ def _to_input(c: Candidate, level: int) -> Candidate:
     k = 1 << level
     x, y, bw, bh = c.bbox_px
     # pyrDown's pixel i is centred on the input's pixel 2i.
-    return replace(
-        c,
-        bbox_px=(x * k, y * k, bw * k, bh * k),
-        center_px=(c.center_px[0] * k, c.center_px[1] * k),
-        size_px=c.size_px * k,
-        span_px=c.span_px * k,
+    return Candidate(
+        (x * k, y * k, bw * k, bh * k),
+        (c.center_px[0] * k, c.center_px[1] * k),
+        c.size_px * k,
+        c.span_px * k,
+        c.contrast,
+        c.ratio,
     )
 
 
@@ -187,11 +197,9 @@ def _quantile(values: F32, q: float = 0.9) -> float:
     """The ``q`` quantile of the values, nearest below (a spot's contrast at 0.9: robust to
     one hot pixel)."""
     k = int(q * (values.size - 1))
-    return float(np.partition(values, k)[k])
-
-
-def _inside(x: int, y: int, box: tuple[int, int, int, int]) -> bool:
-    return box[0] <= x < box[0] + box[2] and box[1] <= y < box[1] + box[3]
+    part = values.copy()  # np.partition's own copy, without its dispatch
+    part.partition(k)
+    return float(part[k])
 
 
 @dataclass(frozen=True, slots=True)
@@ -205,10 +213,16 @@ class _Responses:
 
 
 def _grow(
-    resp: _Responses, which: int, seed: tuple[int, int], floor: float, cfg: AppearanceConfig
+    resp: _Responses,
+    which: int,
+    seed: tuple[int, int],
+    floor: float,
+    cfg: AppearanceConfig,
+    *,
+    ratio: float,
 ) -> Candidate | None:
     """The component of the ``which`` (0 dark, 1 bright) top-hat >= ``floor`` around the
-    ``seed`` pixel, measured; None when it is no spot:
+    ``seed`` pixel (of that ``ratio``), measured; None when it is no spot:
 
     - reaching half a line from the seed (a band, texture: the line did not remove it);
     - a streak (the far ground's fields squeezed into lines at the horizon; masts, wires);
@@ -230,7 +244,7 @@ def _grow(
         (r >= floor).astype(np.uint8), connectivity=8
     )
     label = int(labels[y - wy0, x - wx0])
-    bx, by, bw, bh = (int(v) for v in stats[label, :4])
+    bx, by, bw, bh = stats[label, :4].tolist()
     if bx == 0 or by == 0 or bx + bw == r.shape[1] or by + bh == r.shape[0]:
         return None
     aspect = cfg.max_aspect
@@ -242,7 +256,7 @@ def _grow(
         return None
     (cx, cy), area, span = _size(r, own_all, contrast)
     return Candidate(
-        (wx0 + bx, wy0 + by, bw, bh), (wx0 + cx, wy0 + cy), math.sqrt(area), span, contrast, 0.0
+        (wx0 + bx, wy0 + by, bw, bh), (wx0 + cx, wy0 + cy), math.sqrt(area), span, contrast, ratio
     )
 
 
@@ -266,8 +280,8 @@ def _spot_contrast(
     upright = float(resp.upright[which][window][inside].max())
     if upright < max(_MIN_UPRIGHT * contrast, cfg.min_contrast):
         return None
-    near = cv2.dilate(own, np.ones((3, 3), np.uint8))
-    ring = cv2.dilate(own, np.ones((2 * _RING_PX + 3,) * 2, np.uint8)) > near
+    near = cv2.dilate(own, _NEAR)
+    ring = cv2.dilate(own, _RING) > near
     if ring.any():
         both = r[ring] + resp.line[1 - which][window][ring]  # the background's texture
         if _quantile(both, _RING_QUANTILE) > cfg.max_ring * contrast:
@@ -285,17 +299,16 @@ def _size(
     length of a bar with the same spread along the longest axis (sqrt(12 lambda_max), plus
     the pixel's own width): a bird's wingspan, which holds as its wings beat while its area
     halves."""
-    pixels = (response >= _SIZE_FRACTION * contrast) & (
-        cv2.dilate(own, np.ones((2 * _PAD_PX + 1,) * 2, np.uint8)) > 0
-    )
+    pixels = (response >= _SIZE_FRACTION * contrast) & (cv2.dilate(own, _PAD) > 0)
     cover = np.where(pixels, np.minimum(response / contrast, 1.0), 0.0)
     area = max(float(cover.sum()), 1.0)
+    by_col, by_row = cover.sum(axis=0), cover.sum(axis=1)
     cols, rows = np.arange(cover.shape[1]), np.arange(cover.shape[0])
-    cx = float(cover.sum(axis=0) @ cols) / area
-    cy = float(cover.sum(axis=1) @ rows) / area
+    cx = float(by_col @ cols) / area
+    cy = float(by_row @ rows) / area
     dx, dy = cols - cx, rows - cy
-    sxx = float(cover.sum(axis=0) @ (dx * dx)) / area
-    syy = float(cover.sum(axis=1) @ (dy * dy)) / area
+    sxx = float(by_col @ (dx * dx)) / area
+    syy = float(by_row @ (dy * dy)) / area
     sxy = float(dy @ cover @ dx) / area
     lam = 0.5 * (sxx + syy) + math.sqrt(max(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
     return (cx, cy), area, math.sqrt(12.0 * lam) + 1.0
@@ -333,7 +346,7 @@ def _forward(ego: F64 | None) -> F64:
     """previous -> current frame points (the inverse of the ego-motion's matrix)."""
     if ego is None:
         return np.eye(3)
-    return np.asarray(np.linalg.inv(ego), np.float64)
+    return inverse(ego)
 
 
 def _apply(m: F64, pts: F64) -> F64:
@@ -397,8 +410,12 @@ def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> lis
         rows[i, : len(w.samples)] = w.samples
     frame, log_span, background = rows[..., 0], rows[..., 1], rows[..., 2]
     against_ego = log_span - background
-    s_img, t_img = _growth(frame, log_span, n)
-    s_ego, t_ego = _growth(frame, against_ego, n)
+    # Both fits at once (row by row: the same as one at a time).
+    k = len(ws)
+    slopes, tstats = _growth(
+        np.concatenate([frame, frame]), np.concatenate([log_span, against_ego]), np.tile(n, 2)
+    )
+    s_img, s_ego, t_img, t_ego = slopes[:k], slopes[k:], tstats[:k], tstats[k:]
     ego_slower = (s_ego < s_img) | ((s_ego == s_img) & (t_ego < t_img))
     slope = np.where(ego_slower, s_ego, s_img)
     tstat = np.where(ego_slower, t_ego, t_img)
@@ -453,24 +470,29 @@ def watch(
     slots: list[Detection | int] = []
     a = cfg.velocity_alpha
     for wi, old in enumerate(olds):
-        # Carried into this frame, unseen so far.
-        w = replace(
-            old,
-            center=(float(pred[wi, 0]), float(pred[wi, 1])),
-            anchor=(float(anchors[wi, 0]), float(anchors[wi, 1])),
-            frames=old.frames + 1,
-            misses=old.misses + 1,
-            background_log=old.background_log + float(grow[wi]),
-            rolled_deg=old.rolled_deg + roll,
-        )
-        if wi not in matched:
-            if w.misses <= cfg.max_misses:
-                out.append(w)
+        # Carried into this frame.
+        anchor = (float(anchors[wi, 0]), float(anchors[wi, 1]))
+        frames = old.frames + 1
+        background_log = old.background_log + float(grow[wi])
+        rolled_deg = old.rolled_deg + roll
+        if wi not in matched:  # and unseen
+            if old.misses + 1 <= cfg.max_misses:
+                out.append(
+                    replace(
+                        old,
+                        center=(float(pred[wi, 0]), float(pred[wi, 1])),
+                        anchor=anchor,
+                        frames=frames,
+                        misses=old.misses + 1,
+                        background_log=background_log,
+                        rolled_deg=rolled_deg,
+                    )
+                )
             continue
         c = candidates[matched[wi]]
         # The background's motion there, not the spot's (whose centre jitters as wings beat).
         swept = math.dist(carried[wi], old.center) > cfg.max_sweep_px_per_frame
-        if swept or abs(w.rolled_deg) > cfg.max_roll_deg:
+        if swept or abs(rolled_deg) > cfg.max_roll_deg:
             # Swept across the image (the camera turns): what it measures while it moves is
             # blurred, interpolated and seen through a changing perspective. Turned by the
             # camera's roll: its extent along the line changes with its angle to it. Either
@@ -478,21 +500,28 @@ def watch(
             # A spot that was a detection stays one for up to ``hold_frames`` sightings, until
             # it can be judged again: the turn is often our own sidestep from it, and it must
             # not vanish from the threat assessment then.
-            fresh = replace(_first_sighting(old.watch_id, c), held=max(w.held - 1, 0))
+            fresh = replace(_first_sighting(old.watch_id, c), held=max(old.held - 1, 0))
             out.append(fresh)
             if fresh.held > 0:
-                slots.append(_detection(replace(fresh, velocity=w.velocity)))
+                slots.append(_detection(replace(fresh, velocity=old.velocity)))
             continue
         vx, vy = c.center_px[0] - carried[wi, 0], c.center_px[1] - carried[wi, 1]
-        sample = (w.frames, math.log(c.span_px), w.background_log)
+        sample = (frames, math.log(c.span_px), background_log)
         slots.append(len(out))
         out.append(
             replace(
-                w,
+                old,
                 center=c.center_px,
+                anchor=anchor,
+                frames=frames,
                 misses=0,
-                velocity=((1 - a) * w.velocity[0] + a * vx, (1 - a) * w.velocity[1] + a * vy),
-                samples=(*w.samples, sample)[-cfg.history_frames :],
+                background_log=background_log,
+                rolled_deg=rolled_deg,
+                velocity=(
+                    (1 - a) * old.velocity[0] + a * vx,
+                    (1 - a) * old.velocity[1] + a * vy,
+                ),
+                samples=(*old.samples, sample)[-cfg.history_frames :],
                 last=c,
             )
         )

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from service.config import DetectConfig
 from service.messages import Detection, EgoMotion, FlowField
 from service.vision.egomotion import predict
+from service.vision.numeric import median
 
 F32 = NDArray[np.float32]
 _MIN_COVERAGE = 0.9  # of a block's source pixels inside the previous frame, by the ego-motion
@@ -140,7 +141,7 @@ def change_ratio(change: Change, above: float = 0.0) -> F32:
 
 def _typical_change(peak: F32) -> float:
     """The frame's typical change peak (its median, noise), never below _MIN_CHANGE."""
-    return max(float(np.median(peak)), _MIN_CHANGE)
+    return max(median(peak.ravel()), _MIN_CHANGE)
 
 
 def _change_ratio(peak: F32, where: NDArray[np.bool_], floor: float | None = None) -> F32:
@@ -192,8 +193,8 @@ def _update_stats(sample: F32, cfg: DetectConfig, state: DetectorState) -> Detec
     n = sample.size
     if n < 4:
         return state
-    med = float(np.median(sample))
-    mad = float(np.median(np.abs(sample - med))) * 1.4826
+    med = median(sample)
+    mad = median(np.abs(sample - med)) * 1.4826
     mu0, sigma0 = (state.mu, state.sigma) if state.frames else (cfg.prior_mu, cfg.prior_sigma)
     # Warm-up: the first frames count as much as the average so far, then eq. 4's moving average.
     a = max(cfg.ma_alpha, 1.0 / (state.frames + 1)) * min(1.0, n / cfg.stats_blocks)
@@ -282,8 +283,8 @@ def _against_the_rest(res: Residual, trusted: NDArray[np.bool_]) -> Residual:
         rest = trusted & ~own
         if int(rest.sum()) < _REST_MIN_BLOCKS:
             continue
-        ru[own] -= np.float32(np.median(res.u[rest]))
-        rv[own] -= np.float32(np.median(res.v[rest]))
+        ru[own] -= np.float32(median(res.u[rest]))
+        rv[own] -= np.float32(median(res.v[rest]))
     return Residual(ru, rv, np.hypot(ru, rv).astype(np.float32))
 
 

@@ -15,12 +15,15 @@ fit says so (``valid`` False) instead of inventing motion.
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from service.config import EgoMotionConfig
 from service.messages import EgoMotion
+from service.vision.numeric import inverse, median
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -107,10 +110,8 @@ def _hypotheses(nx: F64, ny: F64, npx: F64, npy: F64, prior: F64 | None) -> F64:
     out = [IDENTITY.copy()]
     if prior is not None:
         out.append(prior)
-    out.append(_to_matrix(np.array([np.median(npx - nx), np.median(npy - ny)]), "translation"))
-    n = len(nx)
-    rng = np.random.default_rng(_SEED)
-    picks = rng.integers(0, n, size=(_HYPOTHESES, 3))
+    out.append(_to_matrix(np.array([median(npx - nx), median(npy - ny)]), "translation"))
+    picks = _picks(len(nx))
     m = np.stack([nx[picks], ny[picks], np.ones_like(nx[picks])], axis=-1)  # (k, 3, 3)
     det = np.linalg.det(m)
     # A near-collinear sample fixes nothing: drop it (the affine would be wild).
@@ -124,6 +125,15 @@ def _hypotheses(nx: F64, ny: F64, npx: F64, npy: F64, prior: F64 | None) -> F64:
         aff[:, 2, 2] = 1.0
         return np.concatenate([np.stack(out), aff])
     return np.stack(out)
+
+
+@functools.lru_cache(maxsize=_MAX_SCORE_BLOCKS + 1)
+def _picks(n: int) -> NDArray[np.intp]:
+    """(``_HYPOTHESES``, 3) indices of the three-block samples among ``n`` blocks: the same for
+    the same ``n`` (fixed seed), drawn once (read-only)."""
+    picks = np.random.default_rng(_SEED).integers(0, n, size=(_HYPOTHESES, 3))
+    picks.flags.writeable = False
+    return picks
 
 
 def _residuals(hs: F64, nx: F64, ny: F64, npx: F64, npy: F64) -> F64:
@@ -248,8 +258,8 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     result's matrix is in input-frame pixels; ``valid`` is False (and the matrix the identity)
     when too few blocks agree on one motion or they cover too small a part of the frame.
     """
-    grid_x, grid_y = np.meshgrid(xs.astype(np.float64), ys.astype(np.float64))
-    gx, gy = grid_x.ravel(), grid_y.ravel()
+    gx = np.tile(xs.astype(np.float64), len(ys))  # the block centres, row by row
+    gy = np.repeat(ys.astype(np.float64), len(xs))
     fu, fv = u.ravel().astype(np.float64), v.ravel().astype(np.float64)
     fw = weight.ravel().astype(np.float64)
     good = (fw >= cfg.min_weight) & np.isfinite(fu) & np.isfinite(fv)
@@ -262,7 +272,7 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
         idx = idx[:: -(-len(idx) // _MAX_FIT_BLOCKS)]
     cx, cy = gx.mean(), gy.mean()
     t = np.array([[1 / norm_px, 0, -cx / norm_px], [0, 1 / norm_px, -cy / norm_px], [0, 0, 1]])
-    t_inv = np.linalg.inv(t)
+    t_inv = inverse(t)
     nx, ny = (gx[idx] - cx) / norm_px, (gy[idx] - cy) / norm_px
     npx, npy = nx - fu[idx] / norm_px, ny - fv[idx] / norm_px
     w0 = fw[idx]
@@ -296,7 +306,7 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
             out = np.zeros_like(inlier)
             for k in range(1, int(groups.max()) + 1):
                 member = groups == k
-                if member.any() and float(np.median(resid_rest[member])) > 0.5 * inlier_n:
+                if member.any() and median(resid_rest[member]) > 0.5 * inlier_n:
                     out |= member
             if out.any():
                 h_norm, resid, model = fit.refine(h_rest, inlier & ~out)
@@ -307,7 +317,8 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     matrix /= matrix[2, 2]
     in_w = float((w0 * inlier).sum())
     fraction = in_w / max(float(w0.sum()), 1e-12)
-    rms = float(np.sqrt(np.average(resid**2, weights=w0 * inlier + 1e-12))) * norm_px
+    wts = w0 * inlier + 1e-12  # np.average's arithmetic, without its checks
+    rms = float(np.sqrt((resid**2 * wts).sum() / wts.sum())) * norm_px
     # Subsampling thins the blocks evenly: scale the kept weight back to the whole field.
     support = min(in_w * (good.sum() / len(idx)) / max(total_w, 1e-12), 1.0)
     valid = (

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from service.config import DetectConfig
 from service.messages import Detection
+from service.vision.numeric import median
 
 F32 = NDArray[np.float32]
 
@@ -84,7 +85,7 @@ _Core = tuple[slice, slice]
 
 def _against_ring(window: F32, ring: NDArray[np.bool_], _core: _Core, _side: int) -> F32:
     """|pixel - the ring's median|."""
-    return np.asarray(np.abs(window - float(np.median(window[ring]))), np.float32)
+    return np.asarray(np.abs(window - median(window[ring])), np.float32)
 
 
 def _against_top_hat(window: F32, _ring: NDArray[np.bool_], core: _Core, side: int) -> F32:
@@ -104,7 +105,7 @@ def _extent(
 ) -> tuple[tuple[int, int, int, int], tuple[float, float], float] | None:
     """(box, centre, size) in window pixels of the object ``diff`` shows (how far each pixel
     is from the background); None when nothing reliable comes out."""
-    spread = 1.4826 * float(np.median(diff[ring]))  # the ring's median absolute deviation
+    spread = 1.4826 * median(diff[ring])  # the ring's median absolute deviation
     mask = (diff > max(cfg.extent_k_spread * spread, cfg.extent_min_contrast)).astype(np.uint8)
     _, labels = cv2.connectedComponents(mask, connectivity=8)
     # The object: the components that reach into the detection's own blocks.

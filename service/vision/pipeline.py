@@ -38,6 +38,7 @@ from service.vision.detect import (
 from service.vision.egomotion import fit_egomotion, no_motion, predict
 from service.vision.extent import block_size_px, refine_extent
 from service.vision.frames import to_gray
+from service.vision.numeric import inverse
 from service.vision.prefilter import prefilter
 from service.vision.track import TrackerState, predicted_centers, update
 
@@ -173,7 +174,7 @@ class FlowEstimator:
 def _working_matrix(matrix: F64, scale: float) -> F64:
     """An input-pixel map as a working-pixel one (pixel centres scale about -0.5)."""
     s = np.array([[scale, 0.0, 0.5 * scale - 0.5], [0.0, scale, 0.5 * scale - 0.5], [0, 0, 1.0]])
-    return np.asarray(np.linalg.inv(s) @ matrix @ s, np.float64)
+    return np.asarray(inverse(s) @ matrix @ s, np.float64)
 
 
 def _compensated_difference(prev: F32, cur: F32, matrix: F64, scale: float) -> F32:

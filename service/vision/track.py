@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from service.config import TrackConfig
 from service.messages import Detection, Track
 from service.vision.extent import block_size_px
+from service.vision.numeric import inverse
 
 F64 = NDArray[np.float64]
 _SIZE_HITS = 5  # a track's size: the median over this many recent hits (one bad extent is out)
@@ -161,7 +162,7 @@ def _public(t: _TrackState, fps: float) -> Track:
 
 def _forward(ego: F64 | None) -> Mat:
     """previous -> current frame points (the inverse of the ego-motion's matrix)."""
-    return _mat(np.asarray(np.linalg.inv(ego), np.float64)) if ego is not None else _mat(np.eye(3))
+    return _mat(inverse(ego)) if ego is not None else _mat(np.eye(3))
 
 
 def predicted_centers(state: TrackerState, ego: F64 | None = None) -> list[tuple[float, float]]:
