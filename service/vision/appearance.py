@@ -239,17 +239,19 @@ def _grow(
     reach = side // 2 + 1
     wx0, wy0 = max(x - reach, 0), max(y - reach, 0)
     wx1, wy1 = min(x + reach + 1, w), min(y + reach + 1, h)
-    r = response[wy0:wy1, wx0:wx1].astype(np.float32)
+    window = response[wy0:wy1, wx0:wx1]
+    # The floor in float32, the precision of the measures below (most seeds fail first).
     _, labels, stats, _ = cv2.connectedComponentsWithStats(
-        (r >= floor).astype(np.uint8), connectivity=8
+        (window >= np.float32(floor)).view(np.uint8), connectivity=8
     )
     label = int(labels[y - wy0, x - wx0])
     bx, by, bw, bh = stats[label, :4].tolist()
-    if bx == 0 or by == 0 or bx + bw == r.shape[1] or by + bh == r.shape[0]:
+    if bx == 0 or by == 0 or bx + bw == window.shape[1] or by + bh == window.shape[0]:
         return None
     aspect = cfg.max_aspect
     if bw > aspect * bh + 1 or bh > aspect * bw + 1:
         return None
+    r = window.astype(np.float32)
     own_all = (labels == label).astype(np.uint8)
     contrast = _spot_contrast(resp, which, r, own_all, origin=(wx0, wy0), cfg=cfg)
     if contrast is None:

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from service.config import DetectConfig
 from service.messages import Detection
-from service.vision.numeric import median
+from service.vision.numeric import median, percentile
 
 F32 = NDArray[np.float32]
 
@@ -94,8 +94,8 @@ def _against_top_hat(window: F32, _ring: NDArray[np.bool_], core: _Core, side: i
     square = cv2.getStructuringElement(cv2.MORPH_RECT, (side, side))
     dark = cv2.morphologyEx(window, cv2.MORPH_CLOSE, square) - window
     bright = window - cv2.morphologyEx(window, cv2.MORPH_OPEN, square)
-    strong = np.percentile(dark[core], _CONTRAST_PERCENTILE) >= np.percentile(
-        bright[core], _CONTRAST_PERCENTILE
+    strong = percentile(dark[core].ravel(), _CONTRAST_PERCENTILE) >= percentile(
+        bright[core].ravel(), _CONTRAST_PERCENTILE
     )
     return np.asarray(dark if strong else bright, np.float32)
 
@@ -107,16 +107,16 @@ def _extent(
     is from the background); None when nothing reliable comes out."""
     spread = 1.4826 * median(diff[ring])  # the ring's median absolute deviation
     mask = (diff > max(cfg.extent_k_spread * spread, cfg.extent_min_contrast)).astype(np.uint8)
-    _, labels = cv2.connectedComponents(mask, connectivity=8)
+    count, labels = cv2.connectedComponents(mask, connectivity=8)
     # The object: the components that reach into the detection's own blocks.
-    inside = labels[core]
-    keep = np.unique(inside[inside > 0])
-    if keep.size == 0:
+    keep = np.bincount(labels[core].ravel(), minlength=count) > 0
+    keep[0] = False  # the background
+    if not keep.any():
         return None
-    selected = np.isin(labels, keep)
+    selected = keep[labels]
     sx, sy, sw, sh = cv2.boundingRect(selected.astype(np.uint8))
     touches = sx == 0 or sy == 0 or sx + sw == diff.shape[1] or sy + sh == diff.shape[0]
-    contrast = float(np.percentile(diff[selected], _CONTRAST_PERCENTILE))
+    contrast = percentile(diff[selected], _CONTRAST_PERCENTILE)
     if touches or spread > _MAX_SPREAD_RATIO * contrast:
         return None  # overflowing the window, or a textured background
     # Partial pixels at the object's edge: dilate by one and count each by its contrast.

@@ -44,3 +44,28 @@ def _inverse_of(key: bytes) -> NDArray[np.float64]:
     inv = np.asarray(np.linalg.inv(np.frombuffer(key, np.float64).reshape(3, 3)), np.float64)
     inv.flags.writeable = False
     return inv
+
+
+def percentile(values: NDArray[np.number], q: float) -> float:
+    """``float(np.percentile(values, q))`` of a non-empty 1-D array (numpy's default, linear
+    method), to the bit: NaN if any value is NaN; float arrays interpolate in their own
+    precision, integer ones in float64, as numpy does."""
+    n = values.size
+    if values.ndim != 1 or n == 0:
+        raise ValueError(f"percentile: expected a non-empty 1-D array, got shape {values.shape}")
+    if not 0.0 <= q <= 100.0:
+        raise ValueError(f"percentile: q must be in [0, 100], got {q}")
+    virtual = (n - 1) * (q / 100.0)
+    below = min(math.floor(virtual), n - 1)
+    above = min(below + 1, n - 1)
+    part = values.copy() if values.dtype.kind == "f" else values.astype(np.float64)
+    part.partition(sorted({0, below, above, n - 1}))
+    if math.isnan(part[n - 1]):
+        return math.nan
+    a, b = part[below], part[above]
+    if virtual >= n - 1:
+        return float(part[n - 1])
+    t = virtual - below
+    step = b - a
+    # numpy's lerp: from the nearer end (a + (b - a) t, or b - (b - a)(1 - t) from t = 0.5).
+    return float(b - step * (1 - t) if t >= 0.5 else a + step * t)

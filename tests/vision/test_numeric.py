@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from service.vision.numeric import inverse, median
+from service.vision.numeric import inverse, median, percentile
 
 _FLOATS = st.sampled_from([np.float32, np.float64])
 
@@ -79,3 +79,33 @@ def test_inverse_of_a_changed_matrix_is_the_new_ones() -> None:
 def test_inverse_names_what_it_expects() -> None:
     with pytest.raises(ValueError, match="3x3"):
         inverse(np.eye(2))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    data=st.data(),
+    dtype=st.sampled_from([np.float32, np.float64, np.uint8, np.int32]),
+    n=st.integers(1, 300),
+    q=st.floats(0.0, 100.0) | st.sampled_from([0.0, 50.0, 75.0, 90.0, 100.0]),
+)
+def test_percentile_is_numpys_to_the_bit(
+    data: st.DataObject, dtype: type, n: int, q: float
+) -> None:
+    if np.dtype(dtype).kind == "f":
+        width = 32 if dtype is np.float32 else 64
+        elements = st.floats(-1e6, 1e6, width=width, allow_nan=False)
+    else:
+        info = np.iinfo(dtype)
+        elements = st.integers(max(int(info.min), -(10**6)), min(int(info.max), 10**6))
+    values = data.draw(hnp.arrays(dtype, n, elements=elements))
+    before = values.copy()
+    assert percentile(values, q) == float(np.percentile(values, q))
+    np.testing.assert_array_equal(values, before)
+
+
+def test_percentile_with_a_nan_is_nan_and_bad_input_is_named() -> None:
+    assert math.isnan(percentile(np.array([1.0, np.nan, 2.0]), 90.0))
+    with pytest.raises(ValueError, match="non-empty 1-D array"):
+        percentile(np.zeros(0), 50.0)
+    with pytest.raises(ValueError, match=r"q must be in \[0, 100\]"):
+        percentile(np.ones(3), 101.0)
