@@ -108,11 +108,16 @@ class Focus:
 
 def residual_flow(flow: FlowField, ego: EgoMotion) -> Residual:
     """Measured minus predicted flow at every block centre (input-frame px/frame)."""
-    gx, gy = np.meshgrid(flow.centers_x_px, flow.centers_y_px)
+    gx, gy = _centres(flow)
     pu, pv = predict(ego.matrix, gx, gy)
     ru = (flow.u_px - pu).astype(np.float32)
     rv = (flow.v_px - pv).astype(np.float32)
     return Residual(ru, rv, np.hypot(ru, rv).astype(np.float32))
+
+
+def _centres(flow: FlowField) -> tuple[F32, F32]:
+    """The block centres' x (1, cols) and y (rows, 1): broadcast, they are the grid's."""
+    return flow.centers_x_px[None, :], flow.centers_y_px[:, None]
 
 
 def _in_view(flow: FlowField, res: Residual, gx: F32, gy: F32) -> NDArray[np.bool_]:
@@ -182,7 +187,7 @@ def _aperture_speed(res: Residual, tensor: F32, floor: float) -> F32:
 
 
 def _focus_mask(focus: Sequence[Focus], gx: F32, gy: F32) -> NDArray[np.bool_]:
-    mask = np.zeros(gx.shape, bool)
+    mask = np.zeros((gy.shape[0], gx.shape[1]), bool)
     for f in focus:
         mask |= (np.abs(gx - f.x_px) <= f.radius_px) & (np.abs(gy - f.y_px) <= f.radius_px)
     return mask
@@ -222,7 +227,7 @@ def detect(
     so only the residual across it counts in full.
     """
     res = residual_flow(flow, ego)
-    gx, gy = np.meshgrid(flow.centers_x_px, flow.centers_y_px)
+    gx, gy = _centres(flow)
     weight = flow.weight
     trusted = (weight >= cfg.min_weight) & _in_view(flow, res, gx, gy)
     near = _focus_mask(focus, gx, gy) if focus else np.zeros(weight.shape, bool)

@@ -195,8 +195,7 @@ def _working_prediction(bf: BlockFlow, matrix: F64, scale: float) -> F32:
     next frame's global-motion candidate (the camera's motion changes little between frames)."""
     hs, ws = bf.shape
     xs, ys = block_centers(hs, ws, bf.block_px)
-    gx, gy = np.meshgrid(xs, ys)
-    pu, pv = predict(_working_matrix(matrix, scale), gx, gy)
+    pu, pv = predict(_working_matrix(matrix, scale), xs[None, :], ys[:, None])  # the grid
     return np.stack([pu, pv], axis=-1).astype(np.float32)
 
 
