@@ -100,6 +100,10 @@ class DetectConfig(_Section):
     border_ratio: float = Field(3.0, ge=1.0)  # ... and this much higher near the frame's edge
     border_blocks: int = Field(2, ge=0)  # rings of blocks along the edge that border_ratio covers
     change_ratio: float = Field(3.0, ge=0.0)  # compensated difference vs the local one (0: off)
+    # A block whose own content changed a lot counts on its plain speed (an object over an edge
+    # of the background), if its aperture-tested speed still reaches this fraction of T_V
+    # (0: on its plain speed alone; an edge that merely slides along itself does not).
+    own_change_speed_ratio: float = Field(0.45, ge=0.0, le=1.0)
     max_area_fraction: float = Field(0.25, gt=0.0, le=1.0)  # larger blobs are a bad ego fit
     # Without a valid ego-motion, each patch of trusted blocks is taken against the median
     # residual of the trusted blocks outside it, where there are enough (off: against the held

@@ -256,8 +256,14 @@ def detect(
         ratio = _change_ratio(change.peak, candidates)
         bar = np.where(near, cfg.track_ratio * cfg.change_ratio, cfg.change_ratio)
         # A block that changed a lot holds something of its own (a small object over an
-        # edge of the background): its structure tensor is the background's, not the object's.
-        significant = (significant | (candidates & (ratio > _OWN_CHANGE * bar))) & (ratio > bar)
+        # edge of the background): its structure tensor is the background's, not the object's,
+        # so its plain speed counts. Not when the tested speed is far below the bar: an edge
+        # sliding along itself (its match slips along it) changes a lot too where it borders
+        # bright sky, yet its residual lies almost all along the edge.
+        own = candidates & (ratio > _OWN_CHANGE * bar)
+        if cfg.own_change_speed_ratio > 0:
+            own &= tested > cfg.own_change_speed_ratio * local
+        significant = (significant | own) & (ratio > bar)
     n_sig = int(significant.sum())
     if n_sig == 0:
         return (), threshold, state, res

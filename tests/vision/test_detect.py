@@ -218,6 +218,38 @@ def test_residual_along_an_edge_is_not_significant() -> None:
     assert [o.center_px for o in objects] == [pytest.approx((487.5, 327.5), abs=1.0)]
 
 
+def test_a_changed_edge_sliding_along_itself_is_no_object() -> None:
+    """Two blocks on vertical edges whose content changed a lot (the edge of a roof against
+    bright sky, its match slipped along it): the one that slid 0.9 px along its edge is no
+    object; one that moves 0.9 px along it and 0.6 px across it (an object over the edge)
+    is, on its plain speed (the default configuration). With ``own_change_speed_ratio`` 0 both
+    count."""
+    u, v, w = _still()
+    tensor = np.zeros((*u.shape, 3), np.float32)
+    tensor[..., 0] = tensor[..., 2] = 10.0
+    tensor[10, 10] = tensor[20, 30] = (10.0, 0.0, 0.01)  # vertical edges
+    v[10, 10] += 0.9  # along its edge only
+    v[20, 30] += 0.9  # along its edge ...
+    u[20, 30] += 0.6  # ... and across it
+    peak = np.full(u.shape, 2.0, np.float32)
+    peak[10, 10] = peak[20, 30] = 20.0  # both changed a lot
+    change = Change(mean=(peak / 2).astype(np.float32), peak=peak)
+    found = {}
+    default = DetectConfig().own_change_speed_ratio
+    for ratio in (default, 0.0):
+        cfg = DetectConfig(own_change_speed_ratio=ratio)
+        objects, threshold, _, _ = detect(
+            _field(u, v, w), _identity(), cfg, _warm(cfg), change=change, tensor=tensor
+        )
+        assert 0.8 <= threshold < 0.95  # both plain speeds above it, neither tested speed
+        found[ratio] = sorted(o.center_px for o in objects)
+    assert found[default] == [pytest.approx((487.5, 327.5), abs=1.0)]
+    assert found[0.0] == [
+        pytest.approx((167.5, 167.5), abs=1.0),
+        pytest.approx((487.5, 327.5), abs=1.0),
+    ]
+
+
 def _wisps_under_a_pan() -> tuple[F32, F32, F32]:
     """A frame the ego-motion could not be fitted to: 40 scattered wisps of cloud (trusted
     blocks) that the camera's pan moves by -8 +- 0.6 px/frame, the rest blank sky, and a
