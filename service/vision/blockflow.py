@@ -1049,6 +1049,12 @@ def block_flow(
             # Boundaries are found on the coarser levels, where they cost a quarter; the zero
             # vector matters most on the finest level (a target the camera follows).
             alternatives.insert(0, _odd_neighbour(vec) if level > 0 else np.zeros_like(vec))
+            if level == 0 and prior is None and predicted is None:
+                # Neither last frame's field nor a global-motion prediction (the first pair):
+                # the parent field's median vector stands in for the prediction, so that blocks
+                # the coarse levels sent astray (at their frame's edge) come back.
+                median = np.rint(np.median(vec.reshape(-1, 2), axis=0)).astype(vec.dtype)
+                alternatives.append(_beyond(np.broadcast_to(median, vec.shape), vec, 1, vec))
         alternatives = _distinct(vec, alternatives)
         if level == 0:
             return _finest(lv, vec, alternatives, cfg, shape=(h, w), limit=limit)

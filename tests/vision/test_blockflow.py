@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
@@ -187,6 +187,10 @@ def test_bad_candidate_field_raises_value_error_naming_it(name: str) -> None:
     dy=st.floats(-7.0, 7.0),
     seed=st.integers(0, 2**16),
 )
+# Shifts that once sent a corner of the coarse level astray (without the median candidate).
+@example(dx=6.0, dy=6.0, seed=143)
+@example(dx=6.0, dy=6.0, seed=2)
+@example(dx=-5.9375, dy=-6.0, seed=21914)
 def test_random_shift_of_texture_is_recovered(dx: float, dy: float, seed: int) -> None:
     """Property: any shift within the search range of a textured pair is recovered."""
     prev, cur = _pair(_texture(64, 96, seed=seed), dx, dy, 64, 96)
