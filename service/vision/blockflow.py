@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.config import FlowConfig
+from service.vision.numeric import median
 
 F32 = NDArray[np.float32]
 I32 = NDArray[np.int32]
@@ -433,6 +434,17 @@ def _beyond(field: I32, centre: I32, reach: int, otherwise: I32) -> I32:
     ``otherwise``: candidates that a search around ``centre`` covers cost nothing then."""
     far = _chebyshev(field, centre) > reach
     return np.asarray(np.where(far[..., None], field, otherwise), np.int32)
+
+
+def _median_vector(vec: I32) -> I32:
+    """The field's median vector (rounded) at the blocks more than a pixel (Chebyshev) from it,
+    elsewhere the block's own: a global-motion candidate when no prediction is at hand."""
+    mu = round(median(vec[..., 0].ravel().astype(np.float32)))
+    mv = round(median(vec[..., 1].ravel().astype(np.float32)))
+    far = np.maximum(np.abs(vec[..., 0] - mu), np.abs(vec[..., 1] - mv)) > 1
+    out = vec.copy()
+    out[far] = (mu, mv)
+    return out
 
 
 def _odd_neighbour(vec: I32) -> I32:
@@ -1053,8 +1065,7 @@ def block_flow(
                 # Neither last frame's field nor a global-motion prediction (the first pair):
                 # the parent field's median vector stands in for the prediction, so that blocks
                 # the coarse levels sent astray (at their frame's edge) come back.
-                median = np.rint(np.median(vec.reshape(-1, 2), axis=0)).astype(vec.dtype)
-                alternatives.append(_beyond(np.broadcast_to(median, vec.shape), vec, 1, vec))
+                alternatives.append(_median_vector(vec))
         alternatives = _distinct(vec, alternatives)
         if level == 0:
             return _finest(lv, vec, alternatives, cfg, shape=(h, w), limit=limit)

@@ -15,7 +15,7 @@ objects.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -74,6 +74,10 @@ class Change:
 
     mean: F32
     peak: F32
+    typical: float = field(init=False)  # the frame's typical peak: what the ratios divide by
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "typical", _typical_change(self.peak))
 
 
 def change_per_block(image: F32, grid: tuple[int, int], block_px: int) -> Change:
@@ -140,8 +144,7 @@ def change_ratio(change: Change, above: float = 0.0) -> F32:
     ratio cannot exceed ``above`` (their peak is below ``above`` times the frame's typical
     change, the least the ratio divides by) are 0: the ring medians cost."""
     peak = change.peak
-    floor = _typical_change(peak)
-    return _change_ratio(peak, peak > above * floor, floor)
+    return _change_ratio(peak, peak > above * change.typical, change.typical)
 
 
 def _typical_change(peak: F32) -> float:
@@ -149,16 +152,15 @@ def _typical_change(peak: F32) -> float:
     return max(median(peak.ravel()), _MIN_CHANGE)
 
 
-def _change_ratio(peak: F32, where: NDArray[np.bool_], floor: float | None = None) -> F32:
+def _change_ratio(peak: F32, where: NDArray[np.bool_], floor: float) -> F32:
     """At the blocks ``where``, the change peak over what a background block there shows: the
     median over the ring of blocks two away (the local texture: a corrugated wall leaves more
-    behind than sky), but never less than ``floor``, the frame's typical change (computed when
-    not given). Zero elsewhere."""
+    behind than sky), but never less than ``floor``, the frame's typical change. Zero
+    elsewhere."""
     rows, cols = peak.shape
     r, c = np.nonzero(where)
     pad = cv2.copyMakeBorder(peak, _RING, _RING, _RING, _RING, cv2.BORDER_REFLECT)
     ring = pad[r[:, None] + _RING + _RING_DR[None, :], c[:, None] + _RING + _RING_DC[None, :]]
-    floor = _typical_change(peak) if floor is None else floor
     out = np.zeros((rows, cols), np.float32)
     out[r, c] = peak[r, c] / np.maximum(np.median(ring, axis=1), floor)
     return out
@@ -253,7 +255,7 @@ def detect(
         # The peak, over what the blocks around show: a block whose content the ego-motion
         # already explains has not changed more than the local noise and texture make it.
         candidates = trusted & (plain > local)
-        ratio = _change_ratio(change.peak, candidates)
+        ratio = _change_ratio(change.peak, candidates, change.typical)
         bar = np.where(near, cfg.track_ratio * cfg.change_ratio, cfg.change_ratio)
         # A block that changed a lot holds something of its own (a small object over an
         # edge of the background): its structure tensor is the background's, not the object's,
