@@ -310,7 +310,7 @@ class Perceiver:
         gray = flow.gray if isinstance(flow, CompensatedFlow) else None
         dc = self._cfg.detect
         if dc.extent and gray is not None:
-            objects = tuple(refine_extent(o, gray, flow.block_px, dc) for o in objects)
+            objects = tuple(refine_extent(o, gray, flow.block_px, dc, change) for o in objects)
         else:
             objects = tuple(replace(o, size_px=block_size_px(o)) for o in objects)
         ac = self._cfg.appearance

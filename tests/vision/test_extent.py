@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from service.config import DetectConfig
 from service.messages import Detection
+from service.vision.detect import Change
 from service.vision.extent import block_size_px, refine_extent
 
 CFG = DetectConfig()
@@ -83,9 +84,9 @@ def test_a_textured_background_keeps_the_blocks() -> None:
     assert out.size_px == pytest.approx(block_size_px(det))
 
 
-def test_an_object_overflowing_the_window_keeps_the_blocks() -> None:
-    """Only part of a large object moved enough to be found: its pixels run past the window, and
-    the extent cannot be measured there."""
+def test_an_object_overflowing_the_largest_window_keeps_the_blocks() -> None:
+    """Only part of a large object moved enough to be found, and the object runs on past even
+    the largest window: the extent cannot be measured."""
     image = _sky(1).astype(np.uint8)
     image[40:200, 60:260] = 30
     det = _detection((144, 96, 16, 16))
@@ -129,3 +130,53 @@ def test_an_object_on_the_horizon_gets_its_own_size(dark: bool) -> None:
     assert out.size_px == pytest.approx(math.sqrt(w * h), rel=0.25)
     assert out.center_px[0] == pytest.approx(155.5, abs=1.0)
     assert out.center_px[1] == pytest.approx(117.5, abs=1.0)
+
+
+def _change(shape: tuple[int, int], moved: tuple[int, int, int, int] | None) -> Change:
+    """A compensated difference per block: noise everywhere, and high over the blocks of the
+    ``moved`` box (x, y, w, h in pixels)."""
+    peak = np.full((shape[0] // BLOCK, shape[1] // BLOCK), 2.0, np.float32)
+    if moved is not None:
+        x, y, w, h = moved
+        peak[y // BLOCK : -(-(y + h) // BLOCK), x // BLOCK : -(-(x + w) // BLOCK)] = 30.0
+    return Change(mean=peak / 2, peak=peak)
+
+
+@pytest.mark.parametrize("with_change", [True, False])
+def test_a_large_object_found_by_one_block_gets_its_whole_extent(with_change: bool) -> None:
+    """A helicopter close by: only one block of it (its tail, at a corner) moved enough to be
+    found. Its pixels run past that block's window, which grows until the whole object fits;
+    the object moved (its blocks changed), so its extent is what the tracker gets."""
+    image = _sky(6)
+    image[90:150, 100:170] -= 100.0  # 70 x 60, dark
+    det = _detection((96, 80, 16, 16))  # the block over its top left corner
+    change = _change(image.shape, (100, 90, 70, 60)) if with_change else None
+    out = refine_extent(det, image.astype(np.uint8), BLOCK, CFG, change)
+    assert out.center_px[0] == pytest.approx(134.5, abs=0.5)
+    assert out.center_px[1] == pytest.approx(119.5, abs=0.5)
+    assert out.size_px == pytest.approx(math.sqrt(70 * 60), rel=0.1)
+    assert out.bbox_px == (100, 90, 70, 60)
+
+
+def test_a_still_cloud_beside_a_block_keeps_the_blocks() -> None:
+    """What the grown window takes in did not move (a cloud the detection's block overlaps):
+    the motion-compensated difference over it is the frame's noise, and the blocks' measure
+    stands."""
+    image = _sky(7)
+    image[90:150, 100:170] += 40.0  # a bright cloud, still against the background
+    det = _detection((96, 80, 16, 16))
+    out = refine_extent(det, image.astype(np.uint8), BLOCK, CFG, _change(image.shape, None))
+    assert out.bbox_px == det.bbox_px
+    assert out.size_px == pytest.approx(block_size_px(det))
+
+
+def test_a_line_past_the_window_keeps_the_blocks() -> None:
+    """A dark band (a roof's edge, a wire) that the grown window follows to its ends: a line,
+    not an object, even where it changed."""
+    image = _sky(8)
+    image[110:116, 110:210] -= 100.0  # 100 x 6
+    det = _detection((144, 112, 16, 16))
+    change = _change(image.shape, (110, 110, 100, 6))
+    out = refine_extent(det, image.astype(np.uint8), BLOCK, CFG, change)
+    assert out.bbox_px == det.bbox_px
+    assert out.size_px == pytest.approx(block_size_px(det))
