@@ -180,3 +180,40 @@ def test_a_line_past_the_window_keeps_the_blocks() -> None:
     out = refine_extent(det, image.astype(np.uint8), BLOCK, CFG, change)
     assert out.bbox_px == det.bbox_px
     assert out.size_px == pytest.approx(block_size_px(det))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    block=st.tuples(st.integers(0, 19), st.integers(0, 14), st.integers(1, 4), st.integers(1, 4)),
+    blob=st.tuples(
+        st.integers(-40, 340), st.integers(-40, 260), st.integers(1, 200), st.integers(1, 160)
+    ),
+    moved=st.booleans(),
+)
+def test_any_detection_gets_a_box_inside_the_frame(
+    seed: int,
+    block: tuple[int, int, int, int],
+    blob: tuple[int, int, int, int],
+    moved: bool,
+) -> None:
+    """Whatever the image (a blob of any size anywhere, the frame's edges included) and
+    wherever the detection's blocks are, the extent (grown or not) is a box inside the frame
+    with a positive size and its centre inside that box."""
+    image = _sky(seed)
+    x, y, w, h = blob
+    image[max(y, 0) : max(y + h, 0), max(x, 0) : max(x + w, 0)] -= 100.0
+    c, r, nc, nr = block
+    det = _detection((c * BLOCK, r * BLOCK, min(nc, 20 - c) * BLOCK, min(nr, 15 - r) * BLOCK))
+    change = _change(image.shape, (max(x, 0), max(y, 0), w, h) if moved else None)
+    out = refine_extent(det, np.clip(image, 0, 255).astype(np.uint8), BLOCK, CFG, change)
+    bx, by, bw, bh = out.bbox_px
+    assert bx >= 0
+    assert by >= 0
+    assert bw >= 1
+    assert bh >= 1
+    assert bx + bw <= 320
+    assert by + bh <= 240
+    assert bx - 0.5 <= out.center_px[0] <= bx + bw - 0.5 + 1e-6
+    assert by - 0.5 <= out.center_px[1] <= by + bh - 0.5 + 1e-6
+    assert out.size_px > 0
