@@ -167,6 +167,12 @@ class Metrics:
             buckets=LATENCY_BUCKETS_S,
             registry=r,
         )
+        self._stage_cpu = prometheus_client.Counter(
+            "sidestep_stage_cpu_seconds",
+            "CPU time of a stage's work in its worker thread (its share of the process's).",
+            ["stage"],
+            registry=r,
+        )
         self._decision_latency = prometheus_client.Histogram(
             "sidestep_capture_to_decision_seconds",
             "From a frame's capture to the decision made on it.",
@@ -202,6 +208,10 @@ class Metrics:
 
     def observe_stage_latency(self, stage: str, seconds: float) -> None:
         self._stage_latency.labels(stage).observe(seconds)
+
+    def add_stage_cpu(self, stage: str, seconds: float) -> None:
+        """CPU time (the worker thread's own) a stage spent on one item."""
+        self._stage_cpu.labels(stage).inc(seconds)
 
     def stage_timer(self, stage: str) -> AbstractContextManager[Any]:
         """``with metrics.stage_timer("flow"): ...`` observes the block's duration."""

@@ -213,6 +213,8 @@ async def test_metrics_from_own_registry(service: Service) -> None:
     metrics = service.metrics
     metrics.frame_captured()
     metrics.observe_stage_latency("flow", 0.012)
+    metrics.add_stage_cpu("flow", 0.25)
+    metrics.add_stage_cpu("flow", 0.5)
     with metrics.stage_timer("decide"):
         pass
     metrics.observe_decision_latency(0.05)
@@ -236,6 +238,7 @@ async def test_metrics_from_own_registry(service: Service) -> None:
         'sidestep_frames_dropped_total{stage="act"} 0.0',
         'sidestep_stage_latency_seconds_count{stage="flow"} 1.0',
         'sidestep_stage_latency_seconds_count{stage="decide"} 1.0',
+        'sidestep_stage_cpu_seconds_total{stage="flow"} 0.75',
         "sidestep_capture_to_decision_seconds_count 1.0",
         "sidestep_detections_total 2.0",
         "sidestep_confirmed_tracks 1.0",

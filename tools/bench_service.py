@@ -25,7 +25,11 @@ Measured over the window only (not start-up):
 - ``fps_in`` / ``fps_processed``: frames captured / decided per second; ``dropped``: frames
   replaced unread in the frame, flow and tracks channels.
 - ``healthz_ms_p99``: GET /healthz over loopback HTTP from a client thread, 20 per second.
-- ``stage_ms``: per-stage time (flow, perceive) p50/p99.
+- ``stage_ms``: per-stage time (flow, perceive) p50/p99, as the event loop sees it (the thread
+  hops included); ``stage_cpu_ms`` the CPU time of each stage's own work per frame (its worker
+  thread's, ``sidestep_stage_cpu_seconds`` in /metrics), ``stage_cpu_percent`` the same over the
+  window in percent of one core, and ``rest_cpu_percent`` what of ``service_cpu_percent`` is left
+  (the event loop: channels, thread hops, the decide stage, HTTP, metrics, logging).
 
 ``--json`` prints the paced phase's figures at the top level (``latency_ms`` {p50, p99, max},
 ``cpu_percent``, ``rss_mb``, ``fps_in``, ``fps_processed``, ``dropped``, ...) except
@@ -84,6 +88,7 @@ class SampledMetrics(Metrics):
         super().__init__(**kwargs)
         self.decision_s: list[float] = []
         self.stage_s: dict[str, list[float]] = {}
+        self.stage_cpu_s: dict[str, list[float]] = {}
 
     def observe_decision_latency(self, seconds: float) -> None:
         super().observe_decision_latency(seconds)
@@ -92,6 +97,10 @@ class SampledMetrics(Metrics):
     def observe_stage_latency(self, stage: str, seconds: float) -> None:
         super().observe_stage_latency(stage, seconds)
         self.stage_s.setdefault(stage, []).append(seconds)
+
+    def add_stage_cpu(self, stage: str, seconds: float) -> None:
+        super().add_stage_cpu(stage, seconds)
+        self.stage_cpu_s.setdefault(stage, []).append(seconds)
 
 
 class MeteredSource:
@@ -257,6 +266,7 @@ class _Counters:
     n_latency: int = 0
     n_delay: int = 0
     n_stage: dict[str, int] = field(default_factory=dict)
+    n_stage_cpu: dict[str, int] = field(default_factory=dict)
 
 
 def _counters(
@@ -274,6 +284,7 @@ def _counters(
         n_latency=len(metrics.decision_s),
         n_delay=len(source.delays_s),
         n_stage={stage: len(s) for stage, s in metrics.stage_s.items()},
+        n_stage_cpu={stage: len(s) for stage, s in metrics.stage_cpu_s.items()},
     )
 
 
@@ -349,6 +360,19 @@ async def run_phase(name: str, cfg: Config, seconds: float) -> dict[str, Any]:
         },
         "exit_code": code,
     }
+    # What of the service's CPU each stage's own work is (its worker thread's CPU time); the
+    # rest is the event loop's (channels, thread hops, decide, HTTP, metrics, logging).
+    stage_cpu = {
+        stage: samples[start.n_stage_cpu.get(stage, 0) : end.n_stage_cpu.get(stage, 0)]
+        for stage, samples in metrics.stage_cpu_s.items()
+    }
+    result["stage_cpu_ms"] = {stage: _percentiles_ms(s) for stage, s in stage_cpu.items()}
+    result["stage_cpu_percent"] = {
+        stage: round(100.0 * sum(s) / wall, 1) for stage, s in stage_cpu.items()
+    }
+    result["rest_cpu_percent"] = round(
+        result["service_cpu_percent"] - sum(result["stage_cpu_percent"].values()), 1
+    )
     p99 = latency["p99"]
     result["meets"] = {
         "latency_p99_ms": p99 is not None and p99 <= TARGETS["latency_p99_ms"],
@@ -444,6 +468,9 @@ def _report(result: dict[str, Any]) -> str:
             f"  CPU % of one core: {phase['cpu_percent']} = camera {phase['camera_cpu_percent']}"
             f" + service {phase['service_cpu_percent']} + http client "
             f"{phase['client_cpu_percent']}  (target <= {TARGETS['cpu_percent']:g})",
+            "  service CPU % by its stages' own work: "
+            + " + ".join(f"{st} {v}" for st, v in phase["stage_cpu_percent"].items())
+            + f" + the rest (event loop, decide, HTTP) {phase['rest_cpu_percent']}",
             f"  peak RSS MB: {phase['rss_mb']} = camera {phase['camera_rss_mb']} + the rest "
             f"{phase['service_rss_mb']}  (target <= {TARGETS['rss_mb']:g})",
             f"  frames: in {phase['frames_in']} ({phase['fps_in']} fps), processed "

@@ -7,9 +7,7 @@ invalid, instead of a flow field made of two unrelated images.
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
-import time
 from typing import Protocol
 
 import numpy as np
@@ -19,6 +17,7 @@ from numpy.typing import NDArray
 from service.channels import Heartbeat, LatestChannel
 from service.health import Metrics
 from service.messages import FlowField, Frame
+from service.stages import offload
 
 log = structlog.get_logger(__name__)
 
@@ -58,11 +57,9 @@ async def run(
                 )
                 estimator.reset()
             previous = frame
-            t0 = time.perf_counter()
-            flow = await asyncio.to_thread(
-                estimator.step, frame.image, frame.frame_id, frame.t_capture
+            flow = await offload(
+                metrics, STAGE, estimator.step, frame.image, frame.frame_id, frame.t_capture
             )
-            metrics.observe_stage_latency(STAGE, time.perf_counter() - t0)
             if not frame.valid:
                 flow = dataclasses.replace(flow, valid=False)
             flows_out.put(flow)

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import asyncio
-import time
 from typing import Protocol
 
 from service.channels import Heartbeat, LatestChannel
 from service.health import Metrics
 from service.messages import FlowField, Tracks
 from service.recorder import FlightRecorder
+from service.stages import offload
 from service.vision.pipeline import Perception
 
 STAGE = "perceive"
@@ -33,9 +32,7 @@ async def run(
     """Tracks of every flow field taken from ``flows_in`` until it closes; then close."""
     try:
         async for flow in flows_in:
-            t0 = time.perf_counter()
-            perception = await asyncio.to_thread(perceiver.step, flow)
-            metrics.observe_stage_latency(STAGE, time.perf_counter() - t0)
+            perception = await offload(metrics, STAGE, perceiver.step, flow)
             tracks = perception.tracks
             tracks_out.put(tracks)
             metrics.detections(len(perception.detections.objects))
