@@ -1,6 +1,7 @@
 """The daemon's own cost: capture-to-decision latency, CPU, memory, drops, /healthz latency.
 
-    python -m tools.bench_service [--json] [--seconds S] [--width W --height H --fps F]
+    python -m tools.bench_service [--json] [--seconds S] [--repeats N] [--width W --height H]
+                                  [--fps F]
 
 Runs the real service (``service.app.App``: every stage, channel, the health server, the decision
 core; vehicle "none") in this process, in two phases of ``--seconds`` each, after a warm-up:
@@ -30,6 +31,10 @@ Measured over the window only (not start-up):
   thread's, ``sidestep_stage_cpu_seconds`` in /metrics), ``stage_cpu_percent`` the same over the
   window in percent of one core, and ``rest_cpu_percent`` what of ``service_cpu_percent`` is left
   (the event loop: channels, thread hops, the decide stage, HTTP, metrics, logging).
+
+``--repeats N`` runs the paced phase N times (each in a fresh interpreter): the figures are those
+of the run with the median service CPU, ``paced_runs`` has every run in brief, the min / median
+/ max of the CPU and of the p99 latency, and how many runs met each target.
 
 ``--json`` prints the paced phase's figures at the top level (``latency_ms`` {p50, p99, max},
 ``cpu_percent``, ``rss_mb``, ``fps_in``, ``fps_processed``, ``dropped``, ...) except
@@ -428,19 +433,57 @@ def _run_child(phase: str, args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
+def _summary(run: dict[str, Any]) -> dict[str, Any]:
+    """One paced run in brief: what ``--repeats`` lists per run."""
+    return {
+        "service_cpu_percent": run["service_cpu_percent"],
+        "stage_cpu_percent": run.get("stage_cpu_percent", {}),
+        "rest_cpu_percent": run.get("rest_cpu_percent"),
+        "latency_ms": {k: run["latency_ms"][k] for k in ("p50", "p99")},
+        "rss_mb": run["rss_mb"],
+        "dropped": run["dropped"],
+        "meets": run["meets"],
+    }
+
+
+def combine_paced(runs: Sequence[dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The run of median service CPU (the lower of the middle two for an even count: one whole
+    run, not a mix of figures from several), and the spread over all: min, median and max of
+    the CPU and of the p99 latency, and how many runs met each target."""
+    if not runs:
+        raise ValueError("combine_paced: no runs")
+    order = sorted(range(len(runs)), key=lambda i: runs[i]["service_cpu_percent"])
+    median_run = runs[order[(len(runs) - 1) // 2]]
+
+    def spread(values: list[float]) -> list[float]:
+        return [min(values), float(np.median(values)), max(values)]
+
+    p99 = [r["latency_ms"]["p99"] for r in runs if r["latency_ms"]["p99"] is not None]
+    return median_run, {
+        "runs": len(runs),
+        "service_cpu_percent": spread([r["service_cpu_percent"] for r in runs]),
+        "latency_p99_ms": spread(p99) if p99 else None,
+        "runs_meeting": {k: sum(bool(r["meets"][k]) for r in runs) for k in runs[0]["meets"]},
+        "per_run": [_summary(r) for r in runs],
+    }
+
+
 def bench(args: argparse.Namespace) -> dict[str, Any]:
     load = [round(x, 2) for x in os.getloadavg()]
-    phases = {phase: _run_child(phase, args) for phase in PHASES}
-    paced, max_rate = phases["paced"], phases["max_rate"]
+    paced, spread = combine_paced([_run_child("paced", args) for _ in range(args.repeats)])
+    phases = {"paced": paced, "max_rate": _run_child("max_rate", args)}
+    max_rate = phases["max_rate"]
     top = {k: v for k, v in paced.items() if k not in ("phase", "healthz_ms", "healthz_ms_p99")}
     return {
         **top,
         "healthz_ms_p99": max_rate["healthz_ms_p99"],
+        "paced_runs": spread,
         "config": {
             "width": args.width,
             "height": args.height,
             "fps": args.fps,
             "seconds_per_phase": args.seconds,
+            "repeats": args.repeats,
             "cv_threads": args.cv_threads,
             "cpu_count": os.cpu_count(),
             "load_avg_start": load,
@@ -481,6 +524,21 @@ def _report(result: dict[str, Any]) -> str:
             f"  /healthz ms: p50 {hz['p50']}  p99 {hz['p99']}  max {hz['max']}  (n={hz['n']}, "
             f"failures {phase['healthz_failures']})",
         ]
+    runs = result["paced_runs"]
+    if runs["runs"] > 1:
+        lines.append(f"[paced] {runs['runs']} runs (the one above: median service CPU):")
+        for i, r in enumerate(runs["per_run"], 1):
+            lines.append(
+                f"  run {i}: service CPU {r['service_cpu_percent']}%, capture-to-decision p50 "
+                f"{r['latency_ms']['p50']} p99 {r['latency_ms']['p99']} ms, RSS {r['rss_mb']} MB"
+            )
+        cpu, p99 = runs["service_cpu_percent"], runs["latency_p99_ms"]
+        lines.append(
+            f"  service CPU min/median/max {cpu[0]}/{cpu[1]}/{cpu[2]}%, p99 "
+            + (f"{p99[0]}/{p99[1]}/{p99[2]} ms" if p99 else "none")
+            + "; runs meeting each target: "
+            + ", ".join(f"{k} {n}" for k, n in runs["runs_meeting"].items())
+        )
     return "\n".join(lines)
 
 
@@ -490,6 +548,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--seconds", type=float, default=10.0, help="measured seconds per phase")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="paced runs, each in a fresh interpreter (default 1): the figures are the run of "
+        "median service CPU, with the spread over all (the machine's speed drifts from run to "
+        "run by more than the targets' margins)",
+    )
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=30.0)
@@ -508,6 +574,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.seconds <= 0:
         print("bench_service: --seconds must be > 0", file=sys.stderr)
+        return 2
+    if args.repeats < 1:
+        print(f"bench_service: --repeats must be >= 1, got {args.repeats}", file=sys.stderr)
         return 2
     if args.phase is not None:
         configure_logging(LoggingConfig(level="warning"), stream=sys.stderr)
