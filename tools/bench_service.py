@@ -437,8 +437,8 @@ def _summary(run: dict[str, Any]) -> dict[str, Any]:
     """One paced run in brief: what ``--repeats`` lists per run."""
     return {
         "service_cpu_percent": run["service_cpu_percent"],
-        "stage_cpu_percent": run.get("stage_cpu_percent", {}),
-        "rest_cpu_percent": run.get("rest_cpu_percent"),
+        "stage_cpu_percent": run["stage_cpu_percent"],
+        "rest_cpu_percent": run["rest_cpu_percent"],
         "latency_ms": {k: run["latency_ms"][k] for k in ("p50", "p99")},
         "rss_mb": run["rss_mb"],
         "dropped": run["dropped"],

@@ -22,6 +22,8 @@ def test_the_bench_configuration_takes_the_environment_overrides() -> None:
 def _run(cpu: float, p99: float | None, meets_cpu: bool) -> dict[str, Any]:
     return {
         "service_cpu_percent": cpu,
+        "stage_cpu_percent": {"flow": 0.5 * cpu, "perceive": 0.3 * cpu},
+        "rest_cpu_percent": 0.2 * cpu,
         "latency_ms": {"p50": 9.0, "p99": p99},
         "rss_mb": 120.0,
         "dropped": 0,
