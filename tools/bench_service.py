@@ -293,6 +293,13 @@ def _counters(
     )
 
 
+def _in_window(
+    samples: Mapping[str, list[float]], start: Mapping[str, int], end: Mapping[str, int]
+) -> dict[str, list[float]]:
+    """Per stage, the samples taken between two ``_counters`` snapshots (their list lengths)."""
+    return {stage: s[start.get(stage, 0) : end.get(stage, 0)] for stage, s in samples.items()}
+
+
 async def run_phase(name: str, cfg: Config, seconds: float) -> dict[str, Any]:
     """Run the service for ``seconds`` after start-up and warm-up, and measure that window."""
     sources: list[MeteredSource] = []
@@ -360,17 +367,14 @@ async def run_phase(name: str, cfg: Config, seconds: float) -> dict[str, Any]:
         "healthz_ms_p99": healthz["p99"],
         "healthz_failures": client.failures,
         "stage_ms": {
-            stage: _percentiles_ms(samples[start.n_stage.get(stage, 0) : end.n_stage.get(stage, 0)])
-            for stage, samples in metrics.stage_s.items()
+            stage: _percentiles_ms(s)
+            for stage, s in _in_window(metrics.stage_s, start.n_stage, end.n_stage).items()
         },
         "exit_code": code,
     }
     # What of the service's CPU each stage's own work is (its worker thread's CPU time); the
     # rest is the event loop's (channels, thread hops, decide, HTTP, metrics, logging).
-    stage_cpu = {
-        stage: samples[start.n_stage_cpu.get(stage, 0) : end.n_stage_cpu.get(stage, 0)]
-        for stage, samples in metrics.stage_cpu_s.items()
-    }
+    stage_cpu = _in_window(metrics.stage_cpu_s, start.n_stage_cpu, end.n_stage_cpu)
     result["stage_cpu_ms"] = {stage: _percentiles_ms(s) for stage, s in stage_cpu.items()}
     result["stage_cpu_percent"] = {
         stage: round(100.0 * sum(s) / wall, 1) for stage, s in stage_cpu.items()
