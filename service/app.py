@@ -45,6 +45,7 @@ from service.sim.scene import CameraPose, Intruder
 from service.stages import act, capture, decide, flow, perceive
 from service.vehicle.base import LinkState, Vehicle
 from service.vehicle.dryrun import DryRunVehicle
+from service.vision.kernels import warm_up
 from service.vision.pipeline import FlowEstimator, Perceiver
 
 log = structlog.get_logger(__name__)
@@ -303,6 +304,11 @@ class App:
         self._install_signals()
         exit_code = 0
         try:
+            # The block flow's compiled kernels: a few seconds on the first start after an
+            # install (then loaded from numba's cache), paid before the first frame is.
+            began = time.monotonic()
+            await asyncio.to_thread(warm_up)
+            log.info("kernels_ready", seconds=round(time.monotonic() - began, 2))
             self._source = await asyncio.to_thread(
                 self._camera_factory,
                 cfg.camera,

@@ -104,3 +104,13 @@ def test_hardening_keys(unit: dict[str, dict[str, list[str]]]) -> None:
         "char-ttyUSB rw",
     ]
     assert "PrivateDevices" not in service  # it would hide the camera
+
+
+def test_compiled_kernels_cache_in_the_cache_directory(
+    unit: dict[str, dict[str, list[str]]],
+) -> None:
+    """numba's cache is the unit's own CacheDirectory: writable under ProtectSystem=strict."""
+    service = unit["Service"]
+    assert service["CacheDirectory"] == ["sidestep"]
+    assert "NUMBA_CACHE_DIR=/var/cache/sidestep" in service["Environment"]
+    assert service["ProtectSystem"] == ["strict"]

@@ -1,4 +1,4 @@
-"""Block-matching optical flow by the paper's "combined method", vectorised over all blocks.
+"""Block-matching optical flow by the paper's "combined method", one compiled pass per level.
 
 The frame is cut into non-overlapping n x n blocks that cover it (the last row and column of
 blocks may be partial: they are padded by edge replication, their SADs count only their real
@@ -6,7 +6,7 @@ pixels and they weigh by the fraction of real pixels they hold). For each block 
 minimises the SAD between the block in the current frame and the displaced block in the
 previous frame (the paper's eq. 3). The search is hierarchical:
 
-- the coarsest pyramid level: an exhaustive search of a small radius (whole-frame shifts);
+- the coarsest pyramid level: an exhaustive search of a small radius;
 - every finer level: a reduced candidate set (the parent's vector; the odd one out of the
   neighbours' vectors on intermediate levels, the zero vector on the finest; this block's
   vector in the last frame and the global-motion prediction on the coarsest and the finest),
@@ -19,8 +19,7 @@ previous frame (the paper's eq. 3). The search is hierarchical:
   The "parabola", "equiangular" and "none" settings instead fit the finest SAD minimum.
 
 Candidates that the search around a vector covers anyway (within the coarsest level's window,
-within a pixel of the finest level's start) cost nothing, and a candidate field that differs
-from the current one in few blocks is evaluated on just those blocks.
+within a pixel of the finest level's start), or that repeat a block's own vector, cost nothing.
 
 Each block carries a weight: the smaller eigenvalue of its gradient structure tensor (texture
 in two directions; an edge alone does not fix a vector), how distinct its SAD minimum is (the
@@ -30,9 +29,11 @@ little (open sky) take their vector partly from their trusted neighbourhood (a p
 interpolation): their best estimate, for the next frame's prior too; their weight stays low.
 
 Vectors say how content moved from the previous frame to the current one: a block at ``x`` in
-the current frame was at ``x - (u, v)`` in the previous one. Every step is a whole-frame OpenCV
-or numpy operation; the only Python loops run over candidates, offsets and levels, never over
-blocks or pixels.
+the current frame was at ``x - (u, v)`` in the previous one. Each level's search runs block by
+block in a compiled kernel (``service.vision.kernels``: the per-block work is a few hundred
+operations, which as whole-frame numpy/OpenCV passes cost more in per-call overhead than in
+arithmetic); the pyramids, gradients, weights and fill are whole-frame OpenCV or numpy
+operations. No Python loop runs over blocks or pixels.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.config import FlowConfig
+from service.vision.kernels import block_tensor, diamond_blocks, refine_blocks, search_blocks
 from service.vision.numeric import median
 
 F32 = NDArray[np.float32]
@@ -97,309 +99,28 @@ def block_centers(height: int, width: int, block_px: int) -> tuple[F32, F32]:
 # --- per-level machinery ------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=16)
-def _grid(height: int, width: int) -> F32:
-    """(H, W, 2) pixel coordinates (x, y), a memo: the shapes repeat every frame."""
-    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
-    grid = np.dstack([xs, ys])
-    grid.flags.writeable = False
-    return grid
-
-
-def _block_mean(image: F32, n: int, rows: int, cols: int) -> F32:
-    """Mean of every n x n block of a (rows * n, cols * n) image.
-
-    For n a power of two, a cascade of exact halvings: a bilinear sample halfway between two
-    pixels is their mean, and OpenCV's bilinear halving costs far less than INTER_AREA (an
-    n-fold INTER_AREA resize is not special-cased either).
-    """
-    out = image
-    if n & (n - 1) == 0:
-        size = n
-        while size > 1:
-            size //= 2
-            out = _f32(cv2.resize(out, (cols * size, rows * size), interpolation=cv2.INTER_LINEAR))
-    else:
-        out = _f32(cv2.resize(out, (cols, rows), interpolation=cv2.INTER_AREA))
-    return out
-
-
-@functools.lru_cache(maxsize=16)
-def _tiles(rows: int, cols: int, n: int, r: int, *, height: int, width: int) -> tuple[F32, F32]:
-    """Tiles of n + 2r pixels side by side, one per block: the pixel coordinates (x, y) each
-    tile pixel has at the zero vector (the block grown by r on every side), and a mask of the
-    tiles' n x n interiors that lie inside the height x width image (a memo: the shapes
-    repeat every frame)."""
-    t = n + 2 * r
-    xs = (np.arange(cols)[:, None] * n + np.arange(t)[None, :] - r).ravel().astype(np.float32)
-    ys = (np.arange(rows)[:, None] * n + np.arange(t)[None, :] - r).ravel().astype(np.float32)
-    grid = np.dstack(np.meshgrid(xs, ys))
-    inner = np.zeros(t, np.float32)
-    inner[r : r + n] = 1.0
-    in_x = np.tile(inner, cols) * (xs < width)
-    in_y = np.tile(inner, rows) * (ys < height)
-    mask = np.outer(in_y, in_x).astype(np.float32)
-    grid.flags.writeable = False
-    mask.flags.writeable = False
-    return grid, mask
-
-
-@functools.lru_cache(maxsize=16)
-def _real_mask(height: int, width: int, n: int) -> F32:
-    """For an image padded to whole n x n blocks: 1 on its real pixels, 0 on the padding (a
-    memo: the shapes repeat every frame)."""
-    rows, cols = grid_shape(height, width, n)
-    mask = np.zeros((rows * n, cols * n), np.float32)
-    mask[:height, :width] = 1.0
-    mask.flags.writeable = False
-    return mask
-
-
-@functools.lru_cache(maxsize=16)
-def _inverse_real_fraction(height: int, width: int, n: int) -> F32:
-    inv = (1.0 / _real_fraction((height, width), n)).astype(np.float32)
-    inv.flags.writeable = False
-    return inv
-
-
-def _per_pixel(field: F32, n: int) -> F32:
-    """A per-block array repeated over each block's n x n pixels."""
-    return np.repeat(np.repeat(field, n, axis=1), n, axis=0)  # columns first: rows then copy whole
-
-
 class _Level:
-    """One pyramid level: the current image padded to whole blocks, the previous image, and
-    the two ways to evaluate the SAD of many blocks at once."""
+    """One pyramid level: the current image padded to whole n x n blocks (the kernels read
+    each block's real pixels only) and the previous image."""
 
-    def __init__(self, cur: F32, prev: F32, n: int, margin: int) -> None:
+    def __init__(self, cur: F32, prev: F32, n: int) -> None:
         h, w = cur.shape
         self.n = n
         self.rows, self.cols = grid_shape(h, w, n)
-        self.hp, self.wp = self.rows * n, self.cols * n
-        self.margin = margin
-        # Only read from here on, so an image of whole blocks needs no copy.
+        hp, wp = self.rows * n, self.cols * n
         self.cur = (
-            cur
-            if (h, w) == (self.hp, self.wp)
-            else _f32(cv2.copyMakeBorder(cur, 0, self.hp - h, 0, self.wp - w, cv2.BORDER_REPLICATE))
+            np.ascontiguousarray(cur)
+            if (h, w) == (hp, wp)
+            else _f32(cv2.copyMakeBorder(cur, 0, hp - h, 0, wp - w, cv2.BORDER_REPLICATE))
         )
-        self.prev = prev
+        self.prev = np.ascontiguousarray(prev)
         self.shape = (h, w)
-        # Partial blocks average over their real pixels only: the padding is no evidence.
-        self._inv_real = _inverse_real_fraction(h, w, n) if (h, w) != (self.hp, self.wp) else None
-        self._prev_padded: F32 | None = None
-        self._still: F32 | None = None
-        self._cur_tiles: dict[int, F32] = {}
 
-    def block_mean(self, image: F32) -> F32:
-        """Per-block means over the real pixels of one (hp, wp) image or of k of them stacked,
-        (k * hp, wp): (rows, cols) or (k, rows, cols). Overwrites the padding of ``image``."""
-        k = image.shape[0] // self.hp
-        if self._inv_real is not None:
-            h, w = self.shape
-            slabs = image.reshape(k, self.hp, self.wp)
-            slabs[:, h:, :] = 0.0
-            slabs[:, :, w:] = 0.0
-        out = _block_mean(image, self.n, k * self.rows, self.cols)
-        out = out if k == 1 else out.reshape(k, self.rows, self.cols)
-        return out if self._inv_real is None else np.asarray(out * self._inv_real, np.float32)
-
-    def prev_padded(self) -> F32:
-        """The previous image grown by the search margin (edge replication, as the gathers'
-        BORDER_REPLICATE: shifts and gathers give the same numbers)."""
-        if self._prev_padded is None:
-            m = self.margin
-            h, w = self.prev.shape
-            self._prev_padded = _f32(
-                cv2.copyMakeBorder(
-                    self.prev, m, m + self.hp - h, m, m + self.wp - w, cv2.BORDER_REPLICATE
-                )
-            )
-        return self._prev_padded
-
-    def still(self) -> F32:
-        """The previous image at the zero vector, padded to whole blocks like ``cur``."""
-        if self._still is None:
-            h, w = self.prev.shape
-            self._still = (
-                self.prev
-                if (h, w) == (self.hp, self.wp)
-                else _f32(
-                    cv2.copyMakeBorder(
-                        self.prev, 0, self.hp - h, 0, self.wp - w, cv2.BORDER_REPLICATE
-                    )
-                )
-            )
-        return self._still
-
-    def sad_shifts(self, offsets: list[tuple[int, int]], source: F32 | None = None) -> F32:
-        """(k, rows, cols) mean absolute difference of every block for k global integer shifts
-        of ``source`` (default the previous image) grown by the margin.
-
-        The k difference images go into one stacked buffer and are averaged in one pass.
-        """
-        src = self.prev_padded() if source is None else source
-        m = (src.shape[0] - self.hp) // 2 if source is not None else self.margin
-        hp, wp = self.hp, self.wp
-        buf = np.empty((len(offsets) * hp, wp), np.float32)
-        for k, (dx, dy) in enumerate(offsets):
-            cv2.absdiff(
-                self.cur,
-                src[m - dy : m - dy + hp, m - dx : m - dx + wp],
-                dst=buf[k * hp : (k + 1) * hp],
-            )
-        return np.asarray(self.block_mean(buf), np.float32).reshape(
-            len(offsets), self.rows, self.cols
-        )
-
-    def sads_around(self, vec: I32, offsets: list[tuple[int, int]], r: int = 1) -> F32:
-        """(k, rows, cols) SAD of every block at its vector plus each offset (|dx|, |dy| <= r).
-
-        Exact, with one gather: each block's match grown by r pixels is fetched into a tile of
-        its own (tiles of n + 2r side by side), so an offset is a shift inside every tile; the
-        current blocks sit in the tiles' interiors and a mask keeps only those pixels. Cheaper
-        than a gather per offset once there are more than two.
-        """
-        n, t = self.n, self.n + 2 * r
-        grid, mask = _tiles(self.rows, self.cols, n, r, height=self.shape[0], width=self.shape[1])
-        source = cv2.subtract(grid, _per_pixel(vec.astype(np.float32), t))
-        fetched = cv2.remap(
-            self.prev, source, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
-        )
-        padded = cv2.copyMakeBorder(fetched, r, r, r, r, cv2.BORDER_REPLICATE)
-        cur = self._cur_tiles.get(r)
-        if cur is None:
-            cur = np.zeros(mask.shape, np.float32)
-            cur.reshape(self.rows, t, self.cols, t)[:, r : r + n, :, r : r + n] = self.cur.reshape(
-                self.rows, n, self.cols, n
-            )
-            self._cur_tiles[r] = cur
-        ht, wt = mask.shape
-        buf = np.empty((len(offsets) * ht, wt), np.float32)
-        for k, (dx, dy) in enumerate(offsets):
-            out = buf[k * ht : (k + 1) * ht]
-            cv2.absdiff(cur, padded[r - dy : r - dy + ht, r - dx : r - dx + wt], dst=out)
-            cv2.multiply(out, mask, dst=out)
-        sums = cv2.resize(
-            buf, (self.cols, len(offsets) * self.rows), interpolation=cv2.INTER_AREA
-        ).reshape(len(offsets), self.rows, self.cols)
-        scale = np.float32(t * t / (n * n))
-        if self._inv_real is not None:
-            return np.asarray(sums * (scale * self._inv_real), np.float32)
-        return np.asarray(sums * scale, np.float32)
-
-    def warp(self, field: F32, interpolation: int = cv2.INTER_NEAREST) -> F32:
-        """The previous image fetched at each block's vector (integer or, linearly, sub-pixel)."""
-        source = _per_pixel(field.astype(np.float32), self.n)
-        cv2.subtract(_grid(self.hp, self.wp), source, dst=source)
-        return np.asarray(
-            cv2.remap(self.prev, source, None, interpolation, borderMode=cv2.BORDER_REPLICATE),
-            np.float32,
-        )
-
-    def sad_of(self, warped: F32) -> F32:
-        return self.block_mean(_f32(cv2.absdiff(self.cur, warped)))
-
-    def fetch_blocks(self, vecs: I32, cells: NDArray[np.intp]) -> F32:
-        """(k, n, n) the previous image at a few blocks' (flat indices ``cells``) own integer
-        (k, 2) vectors: one small gather of just those blocks, side by side in a strip."""
-        n, k = self.n, len(cells)
-        r, c = np.divmod(cells, self.cols)
-        steps = np.arange(n, dtype=np.float32)
-        xs = (c * n - vecs[:, 0]).astype(np.float32)[:, None, None] + steps[None, None, :]
-        ys = (r * n - vecs[:, 1]).astype(np.float32)[:, None, None] + steps[None, :, None]
-        map_x = np.broadcast_to(xs, (k, n, n)).transpose(1, 0, 2).reshape(n, k * n)
-        map_y = np.broadcast_to(ys, (k, n, n)).transpose(1, 0, 2).reshape(n, k * n)
-        fetched = cv2.remap(
-            self.prev, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE
-        )
-        return _f32(fetched).reshape(n, k, n).transpose(1, 0, 2)
-
-    def blocks_of(self, image: F32, cells: NDArray[np.intp]) -> F32:
-        """(k, n, n) view-copy of a few blocks of a (hp, wp) image."""
-        r, c = np.divmod(cells, self.cols)
-        return _f32(image.reshape(self.rows, self.n, self.cols, self.n)[r, :, c, :])
-
-    def sad_blocks(self, vecs: I32, cells: NDArray[np.intp]) -> F32:
-        """SAD of a few blocks at their own vectors (see ``fetch_blocks``)."""
-        diff = np.abs(self.blocks_of(self.cur, cells) - self.fetch_blocks(vecs, cells))
-        if self._inv_real is None:
-            return _f32(diff.mean(axis=(1, 2)))
-        real = self.blocks_of(_real_mask(*self.shape, self.n), cells)
-        return _f32((diff * real).mean(axis=(1, 2)) * self._inv_real.ravel()[cells])
-
-    def sad_fields(self, fields: list[I32], reference: tuple[I32, F32] | None = None) -> list[F32]:
-        """SAD of every block at its vector, for each of several (rows, cols, 2) vector fields.
-
-        Two ways to the same numbers, whichever is cheaper: a whole-frame shift per distinct
-        vector (a pan, or the zero field, has few; one shift serves every field that holds the
-        vector), or one per-block gather (remap) per field (a zoom has many distinct vectors).
-        With a ``reference`` field and its SADs, blocks where a field repeats the reference
-        cost nothing (a neighbour's vector inside a smooth field).
-        """
+    def stacked(self, fields: list[I32]) -> I32:
+        """(k, rows, cols, 2) of k candidate fields, for the kernels."""
         if not fields:
-            return []
-        cells = np.arange(self.rows * self.cols)
-        if reference is not None:
-            lives = [np.flatnonzero(_differs(f, reference[0])) for f in fields]
-            if sum(len(live) for live in lives) <= _SPARSE * len(cells):
-                # Few blocks differ from the reference: fetch just those.
-                sparse = []
-                for f, live in zip(fields, lives, strict=True):
-                    sad = reference[1].ravel().copy()
-                    sad[live] = self.sad_blocks(f.reshape(-1, 2)[live], live)
-                    sparse.append(sad.reshape(self.rows, self.cols))
-                return sparse
-        span = 2 * self.margin + 1
-        codes, where, present = [], [], []
-        for f in fields:
-            code = ((f[..., 1] + self.margin) * span + (f[..., 0] + self.margin)).ravel()
-            live = cells if reference is None else np.flatnonzero(_differs(f, reference[0]))
-            codes.append(code)
-            where.append(live)
-            present.append(np.bincount(code[live], minlength=span * span).astype(bool))
-        # Per field, the cheaper way given the shifts already chosen; or shifts for all.
-        covered = np.zeros(span * span, bool)
-        by_shift: list[int] = []
-        for i in sorted(range(len(fields)), key=lambda i: int(present[i].sum())):
-            new = present[i] & ~covered
-            if int(new.sum()) * _SHIFT_COST <= _GATHER_COST:
-                covered |= new
-                by_shift.append(i)
-        union = np.logical_or.reduce(present)
-        greedy = int(covered.sum()) * _SHIFT_COST + (len(fields) - len(by_shift)) * _GATHER_COST
-        if int(union.sum()) * _SHIFT_COST < greedy:
-            covered, by_shift = union, list(range(len(fields)))
-        out: list[F32] = [np.empty(0, np.float32)] * len(fields)
-        chosen = np.flatnonzero(covered)
-        if len(chosen):
-            index = np.zeros(span * span, np.intp)
-            index[chosen] = np.arange(len(chosen))
-            dy, dx = np.divmod(chosen, span)
-            offsets = list(
-                zip((dx - self.margin).tolist(), (dy - self.margin).tolist(), strict=True)
-            )
-            sads = self.sad_shifts(offsets).reshape(len(chosen), -1)
-        for i, f in enumerate(fields):
-            if i not in by_shift:
-                out[i] = self.sad_of(self.warp(f.astype(np.float32)))
-                continue
-            if reference is None:
-                out[i] = sads[index[codes[i]], cells].reshape(self.rows, self.cols)
-                continue
-            base = reference[1].ravel().copy()
-            live = where[i]
-            base[live] = sads[index[codes[i][live]], live]
-            out[i] = base.reshape(self.rows, self.cols)
-        return out
-
-
-# Relative cost of one whole-frame shift (absdiff + block mean) against one per-block gather
-# (map + remap + absdiff + block mean), measured with OpenCV on one core.
-_SHIFT_COST = 1.0
-_GATHER_COST = 5.0
-_SPARSE = 0.3  # fraction of the blocks below which a few-block gather beats whole frames
-_DIAMOND = ((1, 0), (-1, 0), (0, 1), (0, -1))  # +u, -u, +v, -v
+            return np.zeros((0, self.rows, self.cols, 2), np.int32)
+        return np.ascontiguousarray(np.stack(fields), np.int32)
 
 
 def _clamp(vec: NDArray[np.generic], limit: int) -> I32:
@@ -489,81 +210,6 @@ def _distinct(vec: I32, fields: list[I32]) -> list[I32]:
     return out
 
 
-def _select(best_vec: I32, best_sad: F32, fields: list[I32], sads: list[F32]) -> None:
-    """Keep, per block, the field vector with the lowest SAD (in place)."""
-    for cand, sad in zip(fields, sads, strict=True):
-        better = sad < best_sad
-        np.copyto(best_sad, sad, where=better)
-        np.copyto(best_vec, cand, where=better[..., None])
-
-
-def _exhaustive(lv: _Level, radius: int) -> tuple[I32, F32, F32]:
-    """Best integer vector of every block within ``radius`` (whole-frame shifts), its SAD and
-    the sub-pixel vector from parabolas through the SAD surface around it."""
-    side = 2 * radius + 1
-    offsets = [(k % side - radius, k // side - radius) for k in range(side * side)]
-    sads = lv.sad_shifts(offsets)
-    arg = sads.argmin(axis=0)
-    best = sads.min(axis=0)
-    ay, ax = np.divmod(arg, side)
-    vec = np.stack([ax - radius, ay - radius], axis=-1).astype(np.int32)
-    flat = sads.reshape(side * side, -1)
-    cells = np.arange(flat.shape[1]).reshape(arg.shape)
-
-    def at(index: NDArray[np.intp]) -> F32:
-        return np.asarray(flat[np.clip(index, 0, side * side - 1), cells], np.float32)
-
-    sub = vec.astype(np.float32)
-    inner_x = (ax > 0) & (ax < side - 1)
-    inner_y = (ay > 0) & (ay < side - 1)
-    sub[..., 0] += np.where(inner_x, _fit_offset(at(arg - 1), best, at(arg + 1), "parabola"), 0)
-    sub[..., 1] += np.where(
-        inner_y, _fit_offset(at(arg - side), best, at(arg + side), "parabola"), 0
-    )
-    return vec, best, sub
-
-
-def _diamond(
-    lv: _Level,
-    vec: I32,
-    steps: int,
-    limit: int,
-    alternatives: list[I32] | None = None,
-) -> tuple[I32, F32, list[F32], NDArray[np.bool_]]:
-    """Local refinement: up to ``steps`` moves to the lowest SAD of the 4-neighbour diamond.
-
-    The first look also gives the SAD at ``vec`` itself, against which the ``alternatives``
-    compete; a block that an alternative wins takes it unrefined. Returns the vectors, their
-    SAD, the diamond's SADs of the last look and which blocks that look left in place (for
-    those the diamond surrounds the final vector).
-    """
-    offsets = [(0, 0), *_DIAMOND]
-    around = lv.sads_around(vec, offsets)
-    sad = around[0]
-    vec = vec.copy()
-    frozen = np.zeros(sad.shape, bool)
-    if alternatives:
-        before = vec.copy()
-        _select(vec, sad, alternatives, lv.sad_fields(alternatives, (before, around[0].copy())))
-        frozen = _differs(vec, before)
-    settled = np.ones(sad.shape, bool)
-    side = list(around[1:])
-    for step in range(steps):
-        if step > 0:
-            around = lv.sads_around(vec, offsets)
-            side = list(around[1:])
-        stack = np.stack([sad, *side])
-        stack[1:, frozen] = np.inf
-        arg = stack.argmin(axis=0)
-        settled = (arg == 0) & ~frozen
-        if not arg.any():
-            break
-        vec = _clamp(vec + np.array([(0, 0), *_DIAMOND], np.int32)[arg], limit)
-        sad = stack.min(axis=0)
-        frozen = np.zeros(sad.shape, bool)
-    return vec, sad, side, settled
-
-
 def _subpixel_from_diamond(
     vec: I32, sad: F32, side: list[F32], settled: NDArray[np.bool_], method: str
 ) -> F32:
@@ -615,53 +261,6 @@ def _gradients(image: F32) -> tuple[F32, F32]:
     gx = _f32(cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=0.125))
     gy = _f32(cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=0.125))
     return gx, gy
-
-
-def _tensor(lv: _Level, gx: F32, gy: F32) -> _Tensor:
-    """The structure tensor, and the means of gradient x current image that the Lucas-Kanade
-    steps subtract their fetch's from (one pass fewer per step than the difference image)."""
-    hp = lv.hp
-    buf = np.empty((5 * hp, lv.wp), np.float32)
-    for k, (a, b) in enumerate(((gx, gx), (gx, gy), (gy, gy), (gx, lv.cur), (gy, lv.cur))):
-        cv2.multiply(a, b, dst=buf[k * hp : (k + 1) * hp])
-    sxx, sxy, syy, gxc, gyc = lv.block_mean(buf)
-    return _Tensor(sxx, sxy, syy, gxc, gyc)
-
-
-def _lk_step(
-    lv: _Level, gx: F32, gy: F32, t: _Tensor, warped: F32, *, ridge: float, clip: float
-) -> tuple[F32, F32]:
-    """One Lucas-Kanade step per block: the offset that explains what is left of the
-    difference between the block and its match through the block's gradients.
-
-    ``ridge`` (grey^2/px^2) is added to the tensor's diagonal: along an edge, or on a flat
-    block, the step stays put instead of amplifying noise.
-    """
-    buf = np.empty((2 * lv.hp, lv.wp), np.float32)
-    cv2.multiply(gx, warped, dst=buf[: lv.hp])
-    cv2.multiply(gy, warped, dst=buf[lv.hp :])
-    gxw, gyw = lv.block_mean(buf)
-    bx = t.gxc - gxw  # mean of gx * (cur - warped)
-    by = t.gyc - gyw
-    a = t.sxx + ridge
-    c = t.syy + ridge
-    # Positive for any ridge > 0; in float32 an edge's rank-1 tensor can round it to zero.
-    det = np.maximum(a * c - t.sxy * t.sxy, np.float32(1e-12))
-    # cur - warped = -grad . delta  =>  delta = -A^-1 b
-    du = -(c * bx - t.sxy * by) / det
-    dv = -(a * by - t.sxy * bx) / det
-    return np.clip(du, -clip, clip), np.clip(dv, -clip, clip)
-
-
-def _shifted_sads(lv: _Level, warped: F32) -> list[F32]:
-    """SAD of every block one pixel away from its (sub-pixel) match, in the diamond's order.
-
-    Shifts of the warped image: exact inside each block, and within its one-pixel rim it
-    borrows the neighbour's vector (the same in a smooth field). Four whole-frame passes
-    instead of four per-block gathers; it serves the distinctness weight and the SAD check.
-    """
-    padded = _f32(cv2.copyMakeBorder(warped, 1, 1, 1, 1, cv2.BORDER_REPLICATE))
-    return list(lv.sad_shifts(list(_DIAMOND), padded))
 
 
 @functools.lru_cache(maxsize=16)
@@ -745,65 +344,6 @@ _FIRST_STEP_CLIP = 1.5  # px: the integer start is within a pixel; more is a fai
 _LATER_STEP_CLIP = 0.5
 
 
-def _refine_gradient(
-    lv: _Level, start: F32, sad: F32, warped: F32, steps: int
-) -> tuple[F32, F32, list[F32], _Tensor]:
-    """Lucas-Kanade refinement from the SAD match, checked by the SAD criterion.
-
-    ``warped`` is the previous image fetched at ``start`` and ``sad`` its SAD. Each further
-    step starts from a bilinear warp at the last estimate, and where that warp's SAD is not
-    below the start's the block goes back to its start. Returns the sub-pixel vectors, the
-    SAD of the last warp, the SADs one pixel around it and the block's structure tensor.
-    """
-    gx, gy = _gradients(lv.cur)
-    tensor = _tensor(lv, gx, gy)
-    centre = sad
-    sub = start.copy()
-    worse = np.zeros(sad.shape, bool)
-    for step in range(steps):
-        if step > 0:
-            warped = lv.warp(sub, cv2.INTER_LINEAR)
-            centre = lv.sad_of(warped)
-            worse = centre > sad
-            sub[worse] = start[worse]
-            centre = np.minimum(centre, sad)
-        clip = _FIRST_STEP_CLIP if step == 0 else _LATER_STEP_CLIP
-        du, dv = _lk_step(lv, gx, gy, tensor, warped, ridge=_RIDGE, clip=clip)
-        du[worse] = 0.0
-        dv[worse] = 0.0
-        sub[..., 0] += du
-        sub[..., 1] += dv
-    return sub, centre, _shifted_sads(lv, warped), tensor
-
-
-def _alternative_sads(lv: _Level, vec: I32, sad: F32, alternatives: list[I32]) -> list[F32]:
-    """SADs of the finest level's alternative fields; the zero field straight from ``still``."""
-    out = []
-    for f in alternatives:
-        if not f.any():
-            out.append(lv.sad_of(lv.still()))
-        else:
-            out.append(lv.sad_fields([f], (vec, sad))[0])
-    return out
-
-
-def _rewarp(lv: _Level, warped: F32, field: F32, won: NDArray[np.bool_]) -> F32:
-    """The previous image fetched at ``field``, from the fetch that the blocks ``won`` by an
-    (integer) alternative differ from: those blocks take their pixels from the previous image
-    itself if they all took the zero vector, else from a fetch of just those blocks."""
-    if not won.any():
-        return warped
-    if _differs(field, np.zeros_like(field))[won].any():
-        cells = np.flatnonzero(won)
-        r, c = np.divmod(cells, lv.cols)
-        tiles = lv.fetch_blocks(field.reshape(-1, 2)[cells].astype(np.int32), cells)
-        out = warped.copy()
-        out.reshape(lv.rows, lv.n, lv.cols, lv.n)[r, :, c, :] = tiles
-        return out
-    mask = _per_pixel(won.astype(np.uint8), lv.n)
-    return _f32(cv2.copyTo(lv.still(), mask, warped))
-
-
 def _finest(
     lv: _Level,
     vec: I32,
@@ -814,26 +354,35 @@ def _finest(
     limit: int,
 ) -> BlockFlow:
     """The candidates, sub-pixel vectors and weights on the finest level."""
+    h, w = shape
+    gx, gy = _gradients(lv.cur)
+    means = block_tensor(lv.cur, gx, gy, lv.n, h, w)
     if cfg.subpixel == "gradient":
-        # The fetch at the parent's (integer) vectors serves its SAD and the first LK step.
-        warped = lv.warp(vec.astype(np.float32))
-        sad = lv.sad_of(warped)
-        best = vec.copy()
-        _select(best, sad, alternatives, _alternative_sads(lv, vec, sad, alternatives))
-        warped = _rewarp(lv, warped, best.astype(np.float32), _differs(best, vec))
-        sub, centre, side, tensor = _refine_gradient(
-            lv, best.astype(np.float32), sad, warped, cfg.refine_iterations
+        sub, centre, around = refine_blocks(
+            lv.cur,
+            lv.prev,
+            vec,
+            lv.stacked(alternatives),
+            gx,
+            gy,
+            means,
+            lv.n,
+            cfg.refine_iterations,
+            _RIDGE,
+            _FIRST_STEP_CLIP,
+            _LATER_STEP_CLIP,
         )
     else:
-        vec, centre, side, settled = _diamond(lv, vec, cfg.refine_iterations, limit, alternatives)
-        if not settled.all():  # the last step moved: the fit needs the diamond around it
-            side = list(lv.sads_around(vec, list(_DIAMOND)))
+        vec, centre, around, _ = diamond_blocks(
+            lv.cur, lv.prev, vec, lv.stacked(alternatives), lv.n, cfg.refine_iterations, limit
+        )
         if cfg.subpixel == "none":
             sub = vec.astype(np.float32)
-        else:
-            sub = _subpixel_from_diamond(vec, centre, side, np.ones_like(settled), cfg.subpixel)
-        tensor = _tensor(lv, *_gradients(lv.cur))
-    return _weigh(sub, centre, side, tensor, cfg, shape=shape, n=lv.n)
+        else:  # the diamond is around the final vector: fit it wherever it is a minimum
+            sub = _subpixel_from_diamond(
+                vec, centre, list(around), np.ones(centre.shape, bool), cfg.subpixel
+            )
+    return _weigh(sub, centre, list(around), _Tensor(*means), cfg, shape=shape, n=lv.n)
 
 
 def _weigh(
@@ -1041,7 +590,7 @@ def block_flow(
     for level in range(levels - 1, -1, -1):
         scale = 2**level
         limit = max(2, cfg.max_flow_px // scale)
-        lv = _Level(pyr_cur[level], pyr_prev[level], n, limit + 2)
+        lv = _Level(pyr_cur[level], pyr_prev[level], n)
         alternatives = [
             _clamp(np.rint(_resample_grid(f, lv.rows, lv.cols) / scale), limit)
             for f in (prior, predicted)
@@ -1049,8 +598,13 @@ def block_flow(
         ]
         if level == levels - 1:
             radius = min(cfg.coarse_radius_px, limit)
-            vec, sad, sub = _exhaustive(lv, radius)
-            # What lies within the exhaustive window has been looked at already.
+            # The candidates compete with the window's minimum (those inside it cannot beat
+            # it); a single level leaves them to the finest level's refinement below.
+            vec, _, sub = search_blocks(
+                lv.cur, lv.prev, n, radius, lv.stacked(alternatives if level > 0 else [])
+            )
+            if level > 0:
+                continue
             zero = np.zeros_like(vec)
             alternatives = [_beyond(a, zero, radius, vec) for a in alternatives]
         else:
@@ -1069,12 +623,8 @@ def block_flow(
         alternatives = _distinct(vec, alternatives)
         if level == 0:
             return _finest(lv, vec, alternatives, cfg, shape=(h, w), limit=limit)
-        if level == levels - 1:
-            before = vec.copy()
-            _select(vec, sad, alternatives, lv.sad_fields(alternatives, (before, sad.copy())))
-            # A candidate that won a block brings no sub-pixel part of its own.
-            sub = np.where(_differs(vec, before)[..., None], vec, sub)
-        else:
-            vec, sad, side, settled = _diamond(lv, vec, cfg.refine_radius_px, limit, alternatives)
-            sub = _subpixel_from_diamond(vec, sad, side, settled, "parabola")
+        vec, sad, around, settled = diamond_blocks(
+            lv.cur, lv.prev, vec, lv.stacked(alternatives), n, cfg.refine_radius_px, limit
+        )
+        sub = _subpixel_from_diamond(vec, sad, list(around), settled, "parabola")
     raise AssertionError("unreachable: the loop returns on the finest level")

@@ -1,0 +1,413 @@
+"""Compiled per-block kernels (numba) for the block flow's finest level.
+
+On the finest level every block needs a handful of SADs at its own vectors, two or three
+Lucas-Kanade steps and the SADs one pixel around its final match: a few hundred arithmetic
+operations on an 8 x 8 block. As whole-frame numpy/OpenCV passes that is ~40 calls whose
+fixed cost, not their arithmetic, dominates at 320 x 240; one compiled pass over the blocks
+does the same arithmetic with none of it, and releases the GIL while it runs (the event loop
+and the HTTP endpoint stay responsive beside it).
+
+The kernels compute exactly what the docstrings say, per block, with float64 sums; they are
+not Python loops. Compiled code is cached beside this module (or in ``NUMBA_CACHE_DIR``),
+so only the first start after an install pays the compilation (a few seconds).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+F32 = NDArray[np.float32]
+I32 = NDArray[np.int32]
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _fetch(tile: F32, prev: F32, x: float, y: float) -> None:
+    """``prev`` sampled on the unit grid whose first pixel is at (x, y): bilinear, its edge
+    replicated beyond its border (as OpenCV 5's cv2.remap with INTER_LINEAR and
+    BORDER_REPLICATE and float maps). One sub-pixel offset serves the whole tile."""
+    h, w = prev.shape
+    th, tw = tile.shape
+    fx = np.floor(x)
+    fy = np.floor(y)
+    ax = x - fx
+    ay = y - fy
+    ix = int(fx)
+    iy = int(fy)
+    w00 = np.float32((1.0 - ax) * (1.0 - ay))
+    w01 = np.float32(ax * (1.0 - ay))
+    w10 = np.float32((1.0 - ax) * ay)
+    w11 = np.float32(ax * ay)
+    if ix >= 0 and iy >= 0 and ix + tw < w and iy + th < h:
+        for i in range(th):
+            for j in range(tw):
+                tile[i, j] = (
+                    w00 * prev[iy + i, ix + j]
+                    + w01 * prev[iy + i, ix + j + 1]
+                    + w10 * prev[iy + i + 1, ix + j]
+                    + w11 * prev[iy + i + 1, ix + j + 1]
+                )
+        return
+    for i in range(th):
+        y0 = min(max(iy + i, 0), h - 1)
+        y1 = min(max(iy + i + 1, 0), h - 1)
+        for j in range(tw):
+            x0 = min(max(ix + j, 0), w - 1)
+            x1 = min(max(ix + j + 1, 0), w - 1)
+            tile[i, j] = (
+                w00 * prev[y0, x0] + w01 * prev[y0, x1] + w10 * prev[y1, x0] + w11 * prev[y1, x1]
+            )
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _sad_at(cur: F32, prev: F32, x0: int, y0: int, ny: int, nx: int, u: int, v: int) -> float:
+    """Mean |cur - prev displaced by the integer (u, v)| over a block's ny x nx real pixels."""
+    h, w = prev.shape
+    total = np.float32(0.0)
+    if x0 - u >= 0 and y0 - v >= 0 and x0 - u + nx <= w and y0 - v + ny <= h:
+        for i in range(ny):
+            for j in range(nx):
+                total += abs(cur[y0 + i, x0 + j] - prev[y0 - v + i, x0 - u + j])
+        return np.float64(total) / (ny * nx)
+    for i in range(ny):
+        py = min(max(y0 + i - v, 0), h - 1)
+        for j in range(nx):
+            px = min(max(x0 + j - u, 0), w - 1)
+            total += abs(cur[y0 + i, x0 + j] - prev[py, px])
+    return np.float64(total) / (ny * nx)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def refine_blocks(
+    cur: F32,
+    prev: F32,
+    vec: I32,
+    alternatives: I32,
+    gx: F32,
+    gy: F32,
+    means: F32,
+    n: int,
+    steps: int,
+    ridge: float,
+    first_clip: float,
+    later_clip: float,
+) -> tuple[F32, F32, F32]:
+    """The finest level of the block flow, block by block.
+
+    ``cur`` is the current image padded to whole n x n blocks (its real part is ``prev``'s
+    shape), ``prev`` the previous image, ``vec`` (rows, cols, 2) the parent level's integer
+    vectors, ``alternatives`` (k, rows, cols, 2) integer candidate fields, ``gx``/``gy`` the
+    current image's gradients (grey levels per pixel, cur's shape) and ``means`` their block
+    means (``block_tensor``). Per block, over its real pixels:
+
+    1. the SAD at ``vec`` and at each alternative; the lowest wins (the first on a tie);
+    2. ``steps`` Lucas-Kanade steps from the winner, the first clipped to ``first_clip`` px
+       per axis, the later ones to ``later_clip``, with ``ridge`` on the tensor's diagonal;
+       each later step starts from a bilinear fetch at the last estimate, and where that
+       fetch's SAD is above the winner's the block goes back to the winner, the step not
+       taken;
+    3. the SAD of the last fetch (the one the last step started from; the winner's where it
+       went back) and the SADs one pixel away from it, in the order +u, -u, +v, -v.
+
+    Returns the sub-pixel vectors (rows, cols, 2), the SAD at the last fetch (no more than
+    the winner's) and the four SADs around it (4, rows, cols).
+    """
+    h, w = prev.shape
+    rows, cols = vec.shape[0], vec.shape[1]
+    t = n + 2
+    sub = np.empty((rows, cols, 2), np.float32)
+    centre_out = np.empty((rows, cols), np.float32)
+    side = np.empty((4, rows, cols), np.float32)
+    zero = np.float32(0.0)
+    tile = np.empty((t, t), np.float32)
+    warped = np.empty(cur.shape, np.float32)
+    for r in range(rows):
+        y0 = r * n
+        ny = min(n, h - y0)
+        for c in range(cols):
+            x0 = c * n
+            nx = min(n, w - x0)
+            count = ny * nx
+            sxx = np.float64(means[0, r, c])
+            sxy = np.float64(means[1, r, c])
+            syy = np.float64(means[2, r, c])
+            gxc = np.float64(means[3, r, c])
+            gyc = np.float64(means[4, r, c])
+            bu = int(vec[r, c, 0])
+            bv = int(vec[r, c, 1])
+            sad = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv)
+            for k in range(alternatives.shape[0]):
+                au = int(alternatives[k, r, c, 0])
+                av = int(alternatives[k, r, c, 1])
+                if au == bu and av == bv:
+                    continue
+                s = _sad_at(cur, prev, x0, y0, ny, nx, au, av)
+                if s < sad:
+                    sad = s
+                    bu = au
+                    bv = av
+
+            start_u = float(bu)
+            start_v = float(bv)
+            su = start_u
+            sv = start_v
+            centre = sad
+            a11 = sxx + ridge
+            a22 = syy + ridge
+            det = max(a11 * a22 - sxy * sxy, 1e-12)
+            worse = False
+            for step in range(steps):
+                _fetch(tile, prev, x0 - 1 - su, y0 - 1 - sv)
+                worse = False
+                if step > 0:
+                    total = zero
+                    for i in range(ny):
+                        for j in range(nx):
+                            total += abs(cur[y0 + i, x0 + j] - tile[i + 1, j + 1])
+                    fetched = np.float64(total) / count
+                    worse = fetched > sad
+                    if worse:  # back to the start, the step not taken
+                        su = start_u
+                        sv = start_v
+                        centre = sad
+                        continue
+                    centre = fetched
+                bx = by = zero
+                for i in range(ny):
+                    for j in range(nx):
+                        q = tile[i + 1, j + 1]
+                        bx += gx[y0 + i, x0 + j] * q
+                        by += gy[y0 + i, x0 + j] * q
+                ex = gxc - np.float64(bx) / count  # mean of gx * (cur - fetched)
+                ey = gyc - np.float64(by) / count
+                clip = first_clip if step == 0 else later_clip
+                du = -(a22 * ex - sxy * ey) / det
+                dv = -(a11 * ey - sxy * ex) / det
+                su += min(max(du, -clip), clip)
+                sv += min(max(dv, -clip), clip)
+            if steps == 0 or worse:
+                _fetch(tile, prev, x0 - 1 - su, y0 - 1 - sv)
+            sub[r, c, 0] = su
+            sub[r, c, 1] = sv
+            centre_out[r, c] = centre
+            for i in range(n):
+                for j in range(n):
+                    warped[y0 + i, x0 + j] = tile[i + 1, j + 1]
+    # The SADs one pixel around each block's last fetch: the fetch shifted by a pixel, so that
+    # a block's rim borrows its neighbour's fetch (the same in a smooth field).
+    hp, wp = warped.shape
+    for r in range(rows):
+        for c in range(cols):
+            x0, y0, nx, ny = _extent(r, c, n, h, w)
+            plus_u = minus_u = plus_v = minus_v = zero
+            for i in range(ny):
+                y = y0 + i
+                up = max(y - 1, 0)
+                down = min(y + 1, hp - 1)
+                for j in range(nx):
+                    x = x0 + j
+                    p = cur[y, x]
+                    plus_u += abs(p - warped[y, max(x - 1, 0)])
+                    minus_u += abs(p - warped[y, min(x + 1, wp - 1)])
+                    plus_v += abs(p - warped[up, x])
+                    minus_v += abs(p - warped[down, x])
+            count = nx * ny
+            side[0, r, c] = np.float64(plus_u) / count
+            side[1, r, c] = np.float64(minus_u) / count
+            side[2, r, c] = np.float64(plus_v) / count
+            side[3, r, c] = np.float64(minus_v) / count
+    return sub, centre_out, side
+
+
+@numba.njit(cache=True, nogil=True)
+def _parabola(minus: float, centre: float, plus: float) -> float:
+    """Offset of the minimum of the parabola through three equally spaced values from the
+    middle one, in [-0.5, 0.5]; 0 where they do not curve upwards."""
+    den = minus - 2.0 * centre + plus
+    if not den > 1e-6:
+        return 0.0
+    return min(max(0.5 * (minus - plus) / den, -0.5), 0.5)
+
+
+@numba.njit(cache=True, nogil=True)
+def _extent(r: int, c: int, n: int, h: int, w: int) -> tuple[int, int, int, int]:
+    """A block's first pixel (x0, y0) and its real columns and rows (nx, ny)."""
+    return c * n, r * n, min(n, w - c * n), min(n, h - r * n)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def search_blocks(
+    cur: F32, prev: F32, n: int, radius: int, alternatives: I32
+) -> tuple[I32, F32, F32]:
+    """The coarsest level: per block, the integer vector of lowest SAD within ``radius``
+    (the first in row-major order on a tie), then each alternative (k, rows, cols, 2) that is
+    lower still.
+
+    Returns the vectors (rows, cols, 2), their SADs and the sub-pixel vectors: where the
+    window's own minimum won, plus the parabolas through the SADs around it (inside the
+    window); where an alternative won, its integer vector.
+    """
+    h, w = prev.shape
+    rows, cols = -(-h // n), -(-w // n)
+    side = 2 * radius + 1
+    vec = np.empty((rows, cols, 2), np.int32)
+    sad_out = np.empty((rows, cols), np.float32)
+    sub = np.empty((rows, cols, 2), np.float32)
+    window = np.empty((side, side), np.float64)
+    for r in range(rows):
+        for c in range(cols):
+            x0, y0, nx, ny = _extent(r, c, n, h, w)
+            best = -1.0  # no SAD yet (a SAD is never negative; fastmath assumes no inf)
+            bi = bj = 0
+            for i in range(side):
+                for j in range(side):
+                    s = _sad_at(cur, prev, x0, y0, ny, nx, j - radius, i - radius)
+                    window[i, j] = s
+                    if best < 0.0 or s < best:
+                        best = s
+                        bi, bj = i, j
+            bu, bv = bj - radius, bi - radius
+            su, sv = float(bu), float(bv)
+            if 0 < bj < side - 1:
+                su += _parabola(window[bi, bj - 1], best, window[bi, bj + 1])
+            if 0 < bi < side - 1:
+                sv += _parabola(window[bi - 1, bj], best, window[bi + 1, bj])
+            for k in range(alternatives.shape[0]):
+                au = int(alternatives[k, r, c, 0])
+                av = int(alternatives[k, r, c, 1])
+                if au == bu and av == bv:
+                    continue
+                s = _sad_at(cur, prev, x0, y0, ny, nx, au, av)
+                if s < best:
+                    best = s
+                    bu, bv = au, av
+                    su, sv = float(au), float(av)
+            vec[r, c, 0] = bu
+            vec[r, c, 1] = bv
+            sad_out[r, c] = best
+            sub[r, c, 0] = su
+            sub[r, c, 1] = sv
+    return vec, sad_out, sub
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def diamond_blocks(
+    cur: F32, prev: F32, vec: I32, alternatives: I32, n: int, steps: int, limit: int
+) -> tuple[I32, F32, F32, NDArray[np.bool_]]:
+    """Local refinement, per block: the SAD at ``vec`` against each alternative
+    (k, rows, cols, 2; the lowest wins, the first on a tie), then up to ``steps`` moves to
+    the lowest SAD of the 4-neighbour diamond (vectors clamped to ``limit``; the centre
+    wins a tie, then +u, -u, +v, -v). A block that an alternative won takes no first move.
+
+    Returns the vectors (rows, cols, 2), their SADs, the SADs one pixel around them
+    (4, rows, cols: +u, -u, +v, -v) and which blocks the last look left in place (for
+    those the diamond surrounds a minimum).
+    """
+    h, w = prev.shape
+    rows, cols = vec.shape[0], vec.shape[1]
+    out = np.empty((rows, cols, 2), np.int32)
+    sad_out = np.empty((rows, cols), np.float32)
+    side = np.empty((4, rows, cols), np.float32)
+    settled_out = np.empty((rows, cols), np.bool_)
+    for r in range(rows):
+        for c in range(cols):
+            x0, y0, nx, ny = _extent(r, c, n, h, w)
+            bu = int(vec[r, c, 0])
+            bv = int(vec[r, c, 1])
+            sad = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv)
+            frozen = False
+            for k in range(alternatives.shape[0]):
+                au = int(alternatives[k, r, c, 0])
+                av = int(alternatives[k, r, c, 1])
+                if au == bu and av == bv:
+                    continue
+                s = _sad_at(cur, prev, x0, y0, ny, nx, au, av)
+                if s < sad:
+                    sad = s
+                    bu, bv = au, av
+                    frozen = True
+            settled = not frozen  # with no look at all, whether it kept its own vector
+            looked = False
+            pu = mu = pv = mv = 0.0
+            for step in range(steps):
+                if frozen and step == 0:
+                    settled = False
+                    continue
+                looked = True
+                pu = _sad_at(cur, prev, x0, y0, ny, nx, bu + 1, bv)
+                mu = _sad_at(cur, prev, x0, y0, ny, nx, bu - 1, bv)
+                pv = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv + 1)
+                mv = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv - 1)
+                low = min(pu, mu, pv, mv)
+                settled = not low < sad
+                if settled:
+                    break
+                if pu == low:
+                    bu += 1
+                elif mu == low:
+                    bu -= 1
+                elif pv == low:
+                    bv += 1
+                else:
+                    bv -= 1
+                bu = min(max(bu, -limit), limit)
+                bv = min(max(bv, -limit), limit)
+                sad = low
+            if not (looked and settled):  # the last look moved it, or none was taken
+                pu = _sad_at(cur, prev, x0, y0, ny, nx, bu + 1, bv)
+                mu = _sad_at(cur, prev, x0, y0, ny, nx, bu - 1, bv)
+                pv = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv + 1)
+                mv = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv - 1)
+            out[r, c, 0] = bu
+            out[r, c, 1] = bv
+            sad_out[r, c] = sad
+            side[0, r, c] = pu
+            side[1, r, c] = mu
+            side[2, r, c] = pv
+            side[3, r, c] = mv
+            settled_out[r, c] = settled
+    return out, sad_out, side, settled_out
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def block_tensor(cur: F32, gx: F32, gy: F32, n: int, h: int, w: int) -> F32:
+    """Per block of the h x w image's real pixels (``cur`` may be padded beyond them), the
+    means of gx*gx, gx*gy, gy*gy, gx*cur and gy*cur: (5, rows, cols)."""
+    rows, cols = -(-h // n), -(-w // n)
+    out = np.empty((5, rows, cols), np.float32)
+    zero = np.float32(0.0)
+    for r in range(rows):
+        for c in range(cols):
+            x0, y0, nx, ny = _extent(r, c, n, h, w)
+            sxx = sxy = syy = gxc = gyc = zero
+            for i in range(ny):
+                for j in range(nx):
+                    a = gx[y0 + i, x0 + j]
+                    b = gy[y0 + i, x0 + j]
+                    p = cur[y0 + i, x0 + j]
+                    sxx += a * a
+                    sxy += a * b
+                    syy += b * b
+                    gxc += a * p
+                    gyc += b * p
+            count = nx * ny
+            out[0, r, c] = np.float64(sxx) / count
+            out[1, r, c] = np.float64(sxy) / count
+            out[2, r, c] = np.float64(syy) / count
+            out[3, r, c] = np.float64(gxc) / count
+            out[4, r, c] = np.float64(gyc) / count
+    return out
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel for the argument types the block flow
+    passes, so that the first frame does not pay for it: a service calls this at start."""
+    n = 4
+    image = np.zeros((2 * n, 2 * n), np.float32)
+    vec = np.zeros((2, 2, 2), np.int32)
+    none = np.zeros((0, 2, 2, 2), np.int32)
+    means = block_tensor(image, image, image, n, 2 * n, 2 * n)
+    search_blocks(image, image, n, 1, none)
+    diamond_blocks(image, image, vec, none, n, 1, 2)
+    refine_blocks(image, image, vec, none, image, image, means, n, 1, 0.05, 1.5, 0.5)

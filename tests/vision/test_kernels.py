@@ -1,0 +1,203 @@
+"""The block flow's compiled kernels against plain per-block references on seeded images."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from service.config import FlowConfig
+from service.vision import kernels
+from service.vision.blockflow import block_flow
+
+F32 = NDArray[np.float32]
+I32 = NDArray[np.int32]
+
+
+def _image(height: int, width: int, seed: int, blur: float = 1.2) -> F32:
+    rng = np.random.default_rng(seed)
+    raw = rng.random((height, width)).astype(np.float32)
+    tex = cv2.GaussianBlur(raw, (0, 0), blur)
+    return np.asarray((tex - tex.mean()) / tex.std() * 30.0 + 128.0, np.float32)
+
+
+def _padded(image: F32, n: int) -> F32:
+    h, w = image.shape
+    hp, wp = -(-h // n) * n, -(-w // n) * n
+    return np.asarray(
+        cv2.copyMakeBorder(image, 0, hp - h, 0, wp - w, cv2.BORDER_REPLICATE), np.float32
+    )
+
+
+def _sad(cur: F32, prev: F32, block: tuple[int, int, int], u: int, v: int) -> float:
+    """Reference: mean |cur - prev at x - (u, v)| over the pixels of the block (row, column,
+    side) inside prev."""
+    r, c, n = block
+    h, w = prev.shape
+    ys = np.arange(r * n, min(r * n + n, h))
+    xs = np.arange(c * n, min(c * n + n, w))
+    py = np.clip(ys - v, 0, h - 1)
+    px = np.clip(xs - u, 0, w - 1)
+    diff = cur[np.ix_(ys, xs)].astype(np.float64) - prev[np.ix_(py, px)]
+    return float(np.abs(diff).mean())
+
+
+def _random_field(rng: np.random.Generator, rows: int, cols: int, reach: int) -> I32:
+    return rng.integers(-reach, reach + 1, (rows, cols, 2)).astype(np.int32)
+
+
+def test_search_finds_a_whole_frame_shift() -> None:
+    """Every block away from the border finds the shift by (2, -1) px, at a SAD of zero."""
+    scene = _image(80, 104, seed=1)
+    prev = np.ascontiguousarray(scene[8:72, 8:96])
+    cur = np.ascontiguousarray(scene[9:73, 6:94])  # cur(x) = prev(x - (2, -1))
+    none = np.zeros((0, 8, 11, 2), np.int32)
+    vec, sad, sub = kernels.search_blocks(cur, prev, 8, 3, none)
+    inner = np.s_[1:-1, 1:-1]
+    assert np.all(vec[inner] == (2, -1))
+    assert float(sad[inner].max()) < 1e-3
+    assert np.allclose(sub[inner], (2.0, -1.0), atol=0.1)  # a V-shaped minimum, fitted
+
+
+def test_search_matches_the_reference_on_partial_blocks() -> None:
+    """On a size that is no multiple of the block, the window's minimum and its SAD are the
+    reference's (SADs over the real pixels only), and a better candidate wins."""
+    n, radius = 8, 2
+    prev = _image(45, 61, seed=2)
+    cur = _image(45, 61, seed=3)
+    rows, cols = 6, 8
+    rng = np.random.default_rng(4)
+    cand = _random_field(rng, rows, cols, 6)[None]
+    vec, sad, _ = kernels.search_blocks(_padded(cur, n), prev, n, radius, cand)
+    for r in range(rows):
+        for c in range(cols):
+            window = {
+                (u, v): _sad(cur, prev, (r, c, n), u, v)
+                for v in range(-radius, radius + 1)
+                for u in range(-radius, radius + 1)
+            }
+            best = min(window, key=lambda k: window[k])
+            alt = (int(cand[0, r, c, 0]), int(cand[0, r, c, 1]))
+            alt_sad = _sad(cur, prev, (r, c, n), *alt)
+            expect, expect_sad = (alt, alt_sad) if alt_sad < window[best] else (best, window[best])
+            assert tuple(vec[r, c]) == expect
+            assert sad[r, c] == pytest.approx(expect_sad, rel=1e-4)
+
+
+def test_diamond_walks_downhill_to_a_minimum() -> None:
+    """Each move lowers the SAD; a block left in place is no higher than its four
+    neighbours, whose SADs it reports (the reference's, over real pixels)."""
+    n = 8
+    scene = _image(90, 110, seed=5, blur=3.0)  # smooth: the SAD falls towards the truth
+    prev = np.ascontiguousarray(scene[10:70, 10:90])
+    cur = np.ascontiguousarray(scene[13:73, 8:88])  # true flow (2, -3)
+    start = np.zeros((8, 10, 2), np.int32)
+    start[...] = (2, -2)  # a move from the truth (a 4-neighbour walk stops at diagonal minima)
+    none = np.zeros((0, 8, 10, 2), np.int32)
+    vec, sad, side, settled = kernels.diamond_blocks(cur, prev, start, none, n, 8, 10)
+    for r in range(8):
+        for c in range(10):
+            u, v = int(vec[r, c, 0]), int(vec[r, c, 1])
+            assert sad[r, c] == pytest.approx(_sad(cur, prev, (r, c, n), u, v), rel=1e-4)
+            around = [(u + 1, v), (u - 1, v), (u, v + 1), (u, v - 1)]
+            for k, (au, av) in enumerate(around):
+                assert side[k, r, c] == pytest.approx(_sad(cur, prev, (r, c, n), au, av), rel=1e-4)
+            if settled[r, c]:
+                assert sad[r, c] <= side[:, r, c].min() + 1e-4
+            assert sad[r, c] <= _sad(cur, prev, (r, c, n), 2, -2) + 1e-4
+    assert np.all(vec[1:-1, 1:-1] == (2, -3))
+
+
+def test_diamond_lets_a_winning_candidate_skip_the_first_move() -> None:
+    """A block whose candidate beats its own vector takes the candidate, unmoved and not
+    settled, when only one move is allowed."""
+    n = 8
+    scene = _image(64, 64, seed=6)
+    prev = np.ascontiguousarray(scene[8:56, 8:56])
+    cur = np.ascontiguousarray(scene[8:56, 3:51])  # true flow (5, 0)
+    start = np.zeros((6, 6, 2), np.int32)
+    cand = np.zeros((1, 6, 6, 2), np.int32)
+    cand[0, ..., 0] = 4  # a pixel short of the truth
+    vec, _, _, settled = kernels.diamond_blocks(cur, prev, start, cand, n, 1, 10)
+    assert np.all(vec[1:-1, 1:-1] == (4, 0))
+    assert not settled[1:-1, 1:-1].any()
+
+
+def test_fetch_is_bilinear_with_the_edge_replicated() -> None:
+    """A sub-pixel fetch is the bilinear interpolation of the previous image, its edge
+    replicated beyond its border (a plain reference, point by point)."""
+    prev = _image(40, 50, seed=7).astype(np.float64)
+    h, w = prev.shape
+
+    def at(x: float, y: float) -> float:
+        x0, y0 = int(np.floor(x)), int(np.floor(y))
+        ax, ay = x - x0, y - y0
+        xs = [min(max(k, 0), w - 1) for k in (x0, x0 + 1)]
+        ys = [min(max(k, 0), h - 1) for k in (y0, y0 + 1)]
+        top = (1 - ax) * prev[ys[0], xs[0]] + ax * prev[ys[0], xs[1]]
+        bottom = (1 - ax) * prev[ys[1], xs[0]] + ax * prev[ys[1], xs[1]]
+        return float((1 - ay) * top + ay * bottom)
+
+    for x, y in ((10.3, 7.6), (-3.25, 12.5), (44.9, 35.2)):
+        tile = np.empty((10, 10), np.float32)
+        kernels._fetch(tile, prev.astype(np.float32), x, y)
+        ref = np.array([[at(x + j, y + i) for j in range(10)] for i in range(10)])
+        assert np.abs(tile - ref).max() < 1e-3
+
+
+def test_refine_recovers_a_subpixel_shift_and_never_ends_above_the_winner() -> None:
+    """Lucas-Kanade steps from the integer vector find a (0.3, -0.4) px shift, and no block
+    ends at a SAD above the integer winner's."""
+    n = 8
+    scene = _image(80, 80, seed=8)
+    shift = np.array([[1.0, 0.0, 0.3], [0.0, 1.0, -0.4]], np.float32)
+    moved = cv2.warpAffine(scene, shift, (80, 80), flags=cv2.INTER_CUBIC)
+    prev = np.ascontiguousarray(scene[8:72, 8:72])
+    cur = np.ascontiguousarray(moved[8:72, 8:72])
+    gx = np.asarray(cv2.Sobel(cur, cv2.CV_32F, 1, 0, ksize=3, scale=0.125), np.float32)
+    gy = np.asarray(cv2.Sobel(cur, cv2.CV_32F, 0, 1, ksize=3, scale=0.125), np.float32)
+    means = kernels.block_tensor(cur, gx, gy, n, 64, 64)
+    start = np.zeros((8, 8, 2), np.int32)
+    none = np.zeros((0, 8, 8, 2), np.int32)
+    sub, centre, _ = kernels.refine_blocks(
+        cur, prev, start, none, gx, gy, means, n, 2, 0.05, 1.5, 0.5
+    )
+    inner = np.s_[1:-1, 1:-1]
+    err = np.hypot(sub[inner][..., 0] - 0.3, sub[inner][..., 1] + 0.4)
+    assert float(np.median(err)) < 0.05
+    assert float(err.max()) < 0.12
+    for r in range(8):
+        for c in range(8):
+            assert centre[r, c] <= _sad(cur, prev, (r, c, n), 0, 0) + 1e-4
+
+
+def test_block_tensor_is_the_block_mean_of_the_products() -> None:
+    """The tensor's five means over a partial block's real pixels are numpy's."""
+    n = 8
+    image = _image(20, 27, seed=9)
+    gx = _image(20, 27, seed=10)
+    gy = _image(20, 27, seed=11)
+    pad = lambda a: _padded(a, n)  # noqa: E731 - three uses in one expression
+    means = kernels.block_tensor(pad(image), pad(gx), pad(gy), n, 20, 27)
+    ys, xs = np.s_[16:20], np.s_[24:27]  # the corner block: 4 x 3 real pixels
+    expect = [gx * gx, gx * gy, gy * gy, gx * image, gy * image]
+    for k, product in enumerate(expect):
+        assert means[k, 2, 3] == pytest.approx(
+            float(product[ys, xs].astype(np.float64).mean()), rel=1e-4
+        )
+
+
+def test_warm_up_compiles_what_the_block_flow_calls() -> None:
+    """After warm_up, a frame pair through the block flow (both sub-pixel methods) compiles
+    no new kernel specialisation: the first frame of a service pays nothing."""
+    kernels.warm_up()
+    compiled = {
+        name: len(getattr(kernels, name).signatures)
+        for name in ("block_tensor", "search_blocks", "diamond_blocks", "refine_blocks")
+    }
+    prev, cur = _image(60, 84, seed=12), _image(60, 84, seed=13)
+    block_flow(prev, cur, FlowConfig())
+    block_flow(prev, cur, FlowConfig(subpixel="parabola"))
+    after = {name: len(getattr(kernels, name).signatures) for name in compiled}
+    assert after == compiled
