@@ -57,6 +57,7 @@ from numpy.typing import NDArray
 from service.config import AppearanceConfig
 from service.messages import Detection
 from service.vision.egomotion import predict
+from service.vision.kernels import grow_spot
 from service.vision.numeric import inverse
 from service.vision.track import associate
 
@@ -71,9 +72,6 @@ _RING_PX = 3  # the ring around a spot that must be plain: this wide, one pixel 
 _RING_QUANTILE = 0.75  # ... this quantile of its response
 _CELL_PX = 8  # the mean response around a seed is taken on a grid of cells this wide
 _RECENT_GROWTH = 0.25  # of min_growth_per_s: the least a looming spot's recent half grows by
-_NEAR = np.ones((3, 3), np.uint8)  # a spot's own pixels and the next ones
-_RING = np.ones((2 * _RING_PX + 3,) * 2, np.uint8)  # ... and its ring
-_PAD = np.ones((2 * _PAD_PX + 1,) * 2, np.uint8)  # the pixels its size counts
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,15 +191,6 @@ def _to_input(c: Candidate, level: int) -> Candidate:
     )
 
 
-def _quantile(values: F32, q: float = 0.9) -> float:
-    """The ``q`` quantile of the values, nearest below (a spot's contrast at 0.9: robust to
-    one hot pixel)."""
-    k = int(q * (values.size - 1))
-    part = values.copy()  # np.partition's own copy, without its dispatch
-    part.partition(k)
-    return float(part[k])
-
-
 @dataclass(frozen=True, slots=True)
 class _Responses:
     """The working image's top-hats (dark, bright) by the horizontal and the vertical line
@@ -232,88 +221,35 @@ def _grow(
       contrast (texture).
 
     The response of all of these to the horizontal line changes with their contrast, their
-    angle and their surroundings, which would read as looming."""
-    response = resp.line[which]
-    side, (x, y) = resp.side, seed
-    h, w = response.shape
-    reach = side // 2 + 1
-    wx0, wy0 = max(x - reach, 0), max(y - reach, 0)
-    wx1, wy1 = min(x + reach + 1, w), min(y + reach + 1, h)
-    window = response[wy0:wy1, wx0:wx1]
-    # The floor in float32, the precision of the measures below (most seeds fail first).
-    _, labels, stats, _ = cv2.connectedComponentsWithStats(
-        (window >= np.float32(floor)).view(np.uint8), connectivity=8
+    angle and their surroundings, which would read as looming. Its size: the pixels near it
+    that respond with a fixed fraction of its contrast or more, each counted by how much (a
+    fixed fraction keeps the measure when the exposure or the haze changes the contrast; a
+    fixed floor would read that as growth); its span, the length of a bar with the same
+    spread along the longest axis (sqrt(12 lambda_max), plus the pixel's own width): a bird's
+    wingspan, which holds as its wings beat while its area halves. One compiled pass over a
+    window of two lines (``kernels.grow_spot``): most seeds fail a test, and the window is a
+    few hundred pixels, far less work than a dozen OpenCV calls' overhead."""
+    x, y = seed
+    spot, bx, by, bw, bh, cx, cy, area, span, contrast = grow_spot(
+        resp.line[which],
+        resp.upright[which],
+        resp.line[1 - which],
+        x,
+        y,
+        floor,
+        resp.side // 2 + 1,
+        cfg.max_aspect,
+        _MIN_UPRIGHT,
+        cfg.min_contrast,
+        cfg.max_ring,
+        _RING_PX,
+        _RING_QUANTILE,
+        _PAD_PX,
+        _SIZE_FRACTION,
     )
-    label = int(labels[y - wy0, x - wx0])
-    bx, by, bw, bh = stats[label, :4].tolist()
-    if bx == 0 or by == 0 or bx + bw == window.shape[1] or by + bh == window.shape[0]:
+    if not spot:
         return None
-    aspect = cfg.max_aspect
-    if bw > aspect * bh + 1 or bh > aspect * bw + 1:
-        return None
-    r = window.astype(np.float32)
-    own_all = (labels == label).astype(np.uint8)
-    contrast = _spot_contrast(resp, which, r, own_all, origin=(wx0, wy0), cfg=cfg)
-    if contrast is None:
-        return None
-    (cx, cy), area, span = _size(r, own_all, contrast)
-    return Candidate(
-        (wx0 + bx, wy0 + by, bw, bh), (wx0 + cx, wy0 + cy), math.sqrt(area), span, contrast, ratio
-    )
-
-
-def _spot_contrast(
-    resp: _Responses,
-    which: int,
-    r: F32,
-    own: NDArray[np.uint8],
-    *,
-    origin: tuple[int, int],
-    cfg: AppearanceConfig,
-) -> float | None:
-    """The contrast of a component ``own`` of the window ``r`` of the response (its corner at
-    ``origin`` in the working image); None when it is an edge's notch or lies in texture (the
-    last tests of ``_grow``)."""
-    inside = own > 0
-    contrast = max(_quantile(r[inside]), 1e-6)
-    (wx0, wy0), (wh, ww) = origin, r.shape
-    window = np.s_[wy0 : wy0 + wh, wx0 : wx0 + ww]
-    # (Some of it: the lower half of a pale spot astride the horizon is darker than the sky.)
-    upright = float(resp.upright[which][window][inside].max())
-    if upright < max(_MIN_UPRIGHT * contrast, cfg.min_contrast):
-        return None
-    near = cv2.dilate(own, _NEAR)
-    ring = cv2.dilate(own, _RING) > near
-    if ring.any():
-        both = r[ring] + resp.line[1 - which][window][ring]  # the background's texture
-        if _quantile(both, _RING_QUANTILE) > cfg.max_ring * contrast:
-            return None
-    return contrast
-
-
-def _size(
-    response: F32, own: NDArray[np.uint8], contrast: float
-) -> tuple[tuple[float, float], float, float]:
-    """(centre, area, span) in the window of a spot (``own``: its component there) from its
-    top-hat: the pixels near it that respond with a fixed fraction of its ``contrast`` or
-    more, each counted by how much. A fixed fraction keeps the measure when the exposure or
-    the haze changes the contrast (a fixed floor would read that as growth). The span is the
-    length of a bar with the same spread along the longest axis (sqrt(12 lambda_max), plus
-    the pixel's own width): a bird's wingspan, which holds as its wings beat while its area
-    halves."""
-    pixels = (response >= _SIZE_FRACTION * contrast) & (cv2.dilate(own, _PAD) > 0)
-    cover = np.where(pixels, np.minimum(response / contrast, 1.0), 0.0)
-    area = max(float(cover.sum()), 1.0)
-    by_col, by_row = cover.sum(axis=0), cover.sum(axis=1)
-    cols, rows = np.arange(cover.shape[1]), np.arange(cover.shape[0])
-    cx = float(by_col @ cols) / area
-    cy = float(by_row @ rows) / area
-    dx, dy = cols - cx, rows - cy
-    sxx = float(by_col @ (dx * dx)) / area
-    syy = float(by_row @ (dy * dy)) / area
-    sxy = float(dy @ cover @ dx) / area
-    lam = 0.5 * (sxx + syy) + math.sqrt(max(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
-    return (cx, cy), area, math.sqrt(12.0 * lam) + 1.0
+    return Candidate((bx, by, bw, bh), (cx, cy), math.sqrt(area), span, contrast, ratio)
 
 
 # --------------------------------------------------------------------------- candidate tracks

@@ -1,11 +1,13 @@
-"""Compiled per-block kernels (numba) for the block flow's finest level.
+"""Compiled kernels (numba): the block flow's search on each pyramid level, and the growth of
+one appearance seed into its spot.
 
-On the finest level every block needs a handful of SADs at its own vectors, two or three
+Every block needs a handful of SADs at its own vectors and, on the finest level, two or three
 Lucas-Kanade steps and the SADs one pixel around its final match: a few hundred arithmetic
 operations on an 8 x 8 block. As whole-frame numpy/OpenCV passes that is ~40 calls whose
 fixed cost, not their arithmetic, dominates at 320 x 240; one compiled pass over the blocks
 does the same arithmetic with none of it, and releases the GIL while it runs (the event loop
-and the HTTP endpoint stay responsive beside it).
+and the HTTP endpoint stay responsive beside it). A spot's window is a few hundred pixels too,
+and most seeds fail one of its tests early.
 
 The kernels compute exactly what the docstrings say, per block, with float64 sums; they are
 not Python loops. Compiled code is cached beside this module (or in ``NUMBA_CACHE_DIR``),
@@ -196,7 +198,7 @@ def refine_blocks(
                     warped[y0 + i, x0 + j] = tile[i + 1, j + 1]
     # The SADs one pixel around each block's last fetch: the fetch shifted by a pixel, so that
     # a block's rim borrows its neighbour's fetch (the same in a smooth field).
-    hp, wp = warped.shape
+    hp, wp = cur.shape
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
@@ -411,3 +413,161 @@ def warm_up() -> None:
     search_blocks(image, image, n, 1, none)
     diamond_blocks(image, image, vec, none, n, 1, 2)
     refine_blocks(image, image, vec, none, image, image, means, n, 1, 0.05, 1.5, 0.5)
+    spots = np.zeros((9, 9), np.uint8)
+    grow_spot(spots, spots, spots, 4, 4, 1.0, 3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
+
+
+# --- the appearance cue: one seed grown into its spot ------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def _quantile_below(values: NDArray[np.float64], q: float) -> float:
+    """The ``q`` quantile of ``values``, nearest below (the k-th smallest, k = q (n - 1))."""
+    return float(np.sort(values)[int(q * (values.size - 1))])
+
+
+@numba.njit(cache=True, nogil=True)
+def _dilated(own: NDArray[np.bool_], radius: int) -> NDArray[np.bool_]:
+    """``own`` dilated by a (2 radius + 1)-square, within its own bounds (as cv2.dilate's
+    default border: outside counts as nothing)."""
+    hh, ww = own.shape
+    out = np.zeros((hh, ww), np.bool_)
+    for i in range(hh):
+        for j in range(ww):
+            if own[i, j]:
+                for a in range(max(i - radius, 0), min(i + radius + 1, hh)):
+                    for b in range(max(j - radius, 0), min(j + radius + 1, ww)):
+                        out[a, b] = True
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def grow_spot(
+    response: NDArray[np.uint8],
+    upright: NDArray[np.uint8],
+    other: NDArray[np.uint8],
+    x: int,
+    y: int,
+    floor: float,
+    reach: int,
+    max_aspect: float,
+    min_upright: float,
+    min_contrast: float,
+    max_ring: float,
+    ring_px: int,
+    ring_quantile: float,
+    pad_px: int,
+    size_fraction: float,
+) -> tuple[bool, int, int, int, int, float, float, float, float, float]:
+    """The spot around the seed (x, y) of one top-hat ``response``: its 8-connected component
+    of pixels >= ``floor`` inside the window ``reach`` pixels around the seed, and whether it
+    is one (see ``appearance._grow`` for the tests, in the same order): not touching the
+    window's edge, no streak (``max_aspect``), standing out along the vertical line too
+    (``upright``: at least ``min_upright`` of its contrast and ``min_contrast``), a plain ring
+    (the ``ring_quantile`` of ``response`` + ``other`` on the ring from 2 to ``ring_px`` + 1
+    pixels out at most ``max_ring`` of its contrast).
+
+    Returns (is a spot, box x, y, w, h in the window's image, centre x, y, area, span,
+    contrast), the contrast the 0.9 quantile of its pixels' response, the area and span those
+    of the pixels within ``pad_px`` of it that respond with ``size_fraction`` of the contrast
+    (partial pixels counted by how much).
+    """
+    h, w = response.shape
+    wx0, wy0 = max(x - reach, 0), max(y - reach, 0)
+    wx1, wy1 = min(x + reach + 1, w), min(y + reach + 1, h)
+    wh, ww = wy1 - wy0, wx1 - wx0
+    nothing = (False, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    level = np.float32(floor)
+    above = np.empty((wh, ww), np.bool_)
+    for i in range(wh):
+        for j in range(ww):
+            above[i, j] = np.float32(response[wy0 + i, wx0 + j]) >= level
+    own = np.zeros((wh, ww), np.bool_)
+    if above[y - wy0, x - wx0]:  # the seed's component, by a flood fill
+        stack = np.empty((wh * ww, 2), np.int64)
+        stack[0, 0], stack[0, 1] = y - wy0, x - wx0
+        own[y - wy0, x - wx0] = True
+        top = 1
+        while top > 0:
+            top -= 1
+            i, j = stack[top, 0], stack[top, 1]
+            for a in range(max(i - 1, 0), min(i + 2, wh)):
+                for b in range(max(j - 1, 0), min(j + 2, ww)):
+                    if above[a, b] and not own[a, b]:
+                        own[a, b] = True
+                        stack[top, 0], stack[top, 1] = a, b
+                        top += 1
+    else:  # what connected-component labelling calls label 0: every pixel below the floor
+        for i in range(wh):
+            for j in range(ww):
+                own[i, j] = not above[i, j]
+    x0, y0, x1, y1 = ww, wh, -1, -1
+    count = 0
+    for i in range(wh):
+        for j in range(ww):
+            if own[i, j]:
+                count += 1
+                x0, x1 = min(x0, j), max(x1, j)
+                y0, y1 = min(y0, i), max(y1, i)
+    bw, bh = x1 - x0 + 1, y1 - y0 + 1
+    if x0 == 0 or y0 == 0 or x1 == ww - 1 or y1 == wh - 1:
+        return nothing
+    if bw > max_aspect * bh + 1 or bh > max_aspect * bw + 1:
+        return nothing
+    values = np.empty(count, np.float64)
+    stands = 0.0
+    k = 0
+    for i in range(wh):
+        for j in range(ww):
+            if own[i, j]:
+                values[k] = response[wy0 + i, wx0 + j]
+                stands = max(stands, float(upright[wy0 + i, wx0 + j]))
+                k += 1
+    contrast = max(_quantile_below(values, 0.9), 1e-6)
+    if stands < max(min_upright * contrast, min_contrast):
+        return nothing
+    near = _dilated(own, 1)
+    wide = _dilated(own, ring_px + 1)
+    n_ring = 0
+    for i in range(wh):
+        for j in range(ww):
+            if wide[i, j] and not near[i, j]:
+                n_ring += 1
+    if n_ring > 0:
+        both = np.empty(n_ring, np.float64)
+        k = 0
+        for i in range(wh):
+            for j in range(ww):
+                if wide[i, j] and not near[i, j]:
+                    both[k] = float(response[wy0 + i, wx0 + j]) + float(other[wy0 + i, wx0 + j])
+                    k += 1
+        if _quantile_below(both, ring_quantile) > max_ring * contrast:
+            return nothing
+    pad = _dilated(own, pad_px)
+    area = sx = sy = 0.0
+    cover = np.zeros((wh, ww), np.float64)
+    # In float32, as numpy weighs the float32 response against a Python float.
+    bar = np.float32(size_fraction * contrast)
+    scale = np.float32(contrast)
+    for i in range(wh):
+        for j in range(ww):
+            value = np.float32(response[wy0 + i, wx0 + j])
+            if pad[i, j] and value >= bar:
+                part = float(min(value / scale, np.float32(1.0)))
+                cover[i, j] = part
+                area += part
+                sx += part * j
+                sy += part * i
+    area = max(area, 1.0)
+    cx, cy = sx / area, sy / area
+    sxx = syy = sxy = 0.0
+    for i in range(wh):
+        for j in range(ww):
+            part = cover[i, j]
+            sxx += part * (j - cx) * (j - cx)
+            syy += part * (i - cy) * (i - cy)
+            sxy += part * (i - cy) * (j - cx)
+    sxx, syy, sxy = sxx / area, syy / area, sxy / area
+    lam = 0.5 * (sxx + syy) + np.sqrt(max(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
+    span = np.sqrt(12.0 * lam) + 1.0
+    return (True, wx0 + x0, wy0 + y0, bw, bh, wx0 + cx, wy0 + cy, area, span, contrast)

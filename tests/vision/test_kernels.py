@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.config import FlowConfig
+from service.config import AppearanceConfig, FlowConfig
 from service.vision import kernels
+from service.vision.appearance import find_candidates
 from service.vision.blockflow import block_flow
 
 F32 = NDArray[np.float32]
@@ -188,16 +189,58 @@ def test_block_tensor_is_the_block_mean_of_the_products() -> None:
         )
 
 
-def test_warm_up_compiles_what_the_block_flow_calls() -> None:
-    """After warm_up, a frame pair through the block flow (both sub-pixel methods) compiles
-    no new kernel specialisation: the first frame of a service pays nothing."""
+def test_warm_up_compiles_what_the_pipeline_calls() -> None:
+    """After warm_up, a frame pair through the block flow (both sub-pixel methods) and a frame
+    with a spot through the appearance cue compile no new kernel specialisation: the first
+    frame of a service pays nothing."""
     kernels.warm_up()
-    compiled = {
-        name: len(getattr(kernels, name).signatures)
-        for name in ("block_tensor", "search_blocks", "diamond_blocks", "refine_blocks")
-    }
+    names = ("block_tensor", "search_blocks", "diamond_blocks", "refine_blocks", "grow_spot")
+    compiled = {name: len(getattr(kernels, name).signatures) for name in names}
     prev, cur = _image(60, 84, seed=12), _image(60, 84, seed=13)
     block_flow(prev, cur, FlowConfig())
     block_flow(prev, cur, FlowConfig(subpixel="parabola"))
+    sky = np.full((120, 160), 180, np.uint8)
+    sky[60:64, 80:84] = 90
+    assert find_candidates(sky, AppearanceConfig())  # the spot went through grow_spot
     after = {name: len(getattr(kernels, name).signatures) for name in compiled}
     assert after == compiled
+
+
+def _grow(response: NDArray[np.uint8], x: int, y: int) -> tuple[object, ...]:
+    """grow_spot with the appearance cue's constants, a plain other top-hat and the same
+    image standing in for the vertical line's response."""
+    other = np.zeros_like(response)
+    return tuple(
+        kernels.grow_spot(
+            response, response, other, x, y, 6.0, 7, 3.0, 0.3, 6.0, 0.3, 3, 0.75, 2, 0.3
+        )
+    )
+
+
+def test_grow_measures_a_plain_spot() -> None:
+    """A 3 x 2 spot of response 40 on nothing: its box, centre, area, span and contrast."""
+    response = np.zeros((40, 40), np.uint8)
+    response[20:22, 10:13] = 40
+    spot, bx, by, bw, bh, cx, cy, area, span, contrast = _grow(response, 11, 20)
+    assert spot
+    assert (bx, by, bw, bh) == (10, 20, 3, 2)
+    assert (cx, cy) == pytest.approx((11.0, 20.5))
+    assert area == pytest.approx(6.0)
+    assert contrast == 40.0
+    assert span == pytest.approx(np.sqrt(12.0 * 2.0 / 3.0) + 1.0)  # x variance of 3 columns
+
+
+def test_grow_rejects_streaks_bands_and_texture() -> None:
+    """A streak (aspect), a band reaching the window's edge and a spot in a textured ring are
+    no spots; a seed below the floor grows nothing."""
+    streak = np.zeros((40, 40), np.uint8)
+    streak[20, 15:24] = 40
+    band = np.zeros((40, 40), np.uint8)
+    band[18:22, :] = 40
+    textured = np.zeros((40, 40), np.uint8)
+    textured[16:25:2, 16:25:2] = 30
+    textured[20, 20] = 40
+    assert not _grow(streak, 19, 20)[0]
+    assert not _grow(band, 20, 19)[0]
+    assert not _grow(textured, 20, 20)[0]
+    assert not _grow(np.zeros((40, 40), np.uint8), 20, 20)[0]
