@@ -266,6 +266,8 @@ async def test_a_video_file_runs_to_its_end_and_the_service_stops(tmp_path: Path
     events = [e["event"] for e in logs]
     assert "camera_stream_ended" in events
     assert events[-1] == "stopped"
+    # The compiled kernels are ready before the camera opens: no frame waits for them.
+    assert events.index("kernels_ready") < events.index("camera_opened")
 
 
 class Camera:

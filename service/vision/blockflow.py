@@ -114,7 +114,6 @@ class _Level:
             else _f32(cv2.copyMakeBorder(cur, 0, hp - h, 0, wp - w, cv2.BORDER_REPLICATE))
         )
         self.prev = np.ascontiguousarray(prev)
-        self.shape = (h, w)
 
     def stacked(self, fields: list[I32]) -> I32:
         """(k, rows, cols, 2) of k candidate fields, for the kernels."""
@@ -125,12 +124,6 @@ class _Level:
 
 def _clamp(vec: NDArray[np.generic], limit: int) -> I32:
     return np.asarray(np.minimum(np.maximum(vec, -limit), limit), dtype=np.int32)
-
-
-def _differs(a: NDArray[np.generic], b: NDArray[np.generic]) -> NDArray[np.bool_]:
-    """Per block, whether two (rows, cols, 2) fields differ (numpy's reductions over a last
-    axis of two cost ten times this on block grids)."""
-    return np.asarray((a[..., 0] != b[..., 0]) | (a[..., 1] != b[..., 1]))
 
 
 def _chebyshev(a: I32, b: I32) -> I32:
@@ -231,8 +224,6 @@ class _Tensor:
     sxx: F32
     sxy: F32
     syy: F32
-    gxc: F32  # mean of gx * cur
-    gyc: F32
 
     @property
     def lambda_min(self) -> F32:
@@ -382,7 +373,8 @@ def _finest(
             sub = _subpixel_from_diamond(
                 vec, centre, list(around), np.ones(centre.shape, bool), cfg.subpixel
             )
-    return _weigh(sub, centre, list(around), _Tensor(*means), cfg, shape=shape, n=lv.n)
+    tensor = _Tensor(means[0], means[1], means[2])
+    return _weigh(sub, centre, list(around), tensor, cfg, shape=shape, n=lv.n)
 
 
 def _weigh(

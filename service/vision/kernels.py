@@ -81,6 +81,34 @@ def _sad_at(cur: F32, prev: F32, x0: int, y0: int, ny: int, nx: int, u: int, v: 
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
+def _best_candidate(
+    cur: F32,
+    prev: F32,
+    block: tuple[int, int, int, int],
+    start: tuple[int, int, float],
+    alternatives: I32,
+    r: int,
+    c: int,
+) -> tuple[int, int, float, bool]:
+    """The block's (x0, y0, nx, ny) vector of lowest SAD: ``start`` (u, v, its SAD) or the
+    first alternative (k, rows, cols, 2) lower still; and whether an alternative won."""
+    x0, y0, nx, ny = block
+    bu, bv, sad = start
+    won = False
+    for k in range(alternatives.shape[0]):
+        au = int(alternatives[k, r, c, 0])
+        av = int(alternatives[k, r, c, 1])
+        if au == bu and av == bv:
+            continue
+        s = _sad_at(cur, prev, x0, y0, ny, nx, au, av)
+        if s < sad:
+            sad = s
+            bu, bv = au, av
+            won = True
+    return bu, bv, sad, won
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def refine_blocks(
     cur: F32,
     prev: F32,
@@ -125,11 +153,8 @@ def refine_blocks(
     tile = np.empty((t, t), np.float32)
     warped = np.empty(cur.shape, np.float32)
     for r in range(rows):
-        y0 = r * n
-        ny = min(n, h - y0)
         for c in range(cols):
-            x0 = c * n
-            nx = min(n, w - x0)
+            x0, y0, nx, ny = _extent(r, c, n, h, w)
             count = ny * nx
             sxx = np.float64(means[0, r, c])
             sxy = np.float64(means[1, r, c])
@@ -138,18 +163,10 @@ def refine_blocks(
             gyc = np.float64(means[4, r, c])
             bu = int(vec[r, c, 0])
             bv = int(vec[r, c, 1])
-            sad = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv)
-            for k in range(alternatives.shape[0]):
-                au = int(alternatives[k, r, c, 0])
-                av = int(alternatives[k, r, c, 1])
-                if au == bu and av == bv:
-                    continue
-                s = _sad_at(cur, prev, x0, y0, ny, nx, au, av)
-                if s < sad:
-                    sad = s
-                    bu = au
-                    bv = av
-
+            own = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv)
+            bu, bv, sad, _ = _best_candidate(
+                cur, prev, (x0, y0, nx, ny), (bu, bv, own), alternatives, r, c
+            )
             start_u = float(bu)
             start_v = float(bv)
             su = start_u
@@ -167,7 +184,7 @@ def refine_blocks(
                     for i in range(ny):
                         for j in range(nx):
                             total += abs(cur[y0 + i, x0 + j] - tile[i + 1, j + 1])
-                    fetched = np.float64(total) / count
+                    fetched = float(total) / count
                     worse = fetched > sad
                     if worse:  # back to the start, the step not taken
                         su = start_u
@@ -275,16 +292,11 @@ def search_blocks(
                 su += _parabola(window[bi, bj - 1], best, window[bi, bj + 1])
             if 0 < bi < side - 1:
                 sv += _parabola(window[bi - 1, bj], best, window[bi + 1, bj])
-            for k in range(alternatives.shape[0]):
-                au = int(alternatives[k, r, c, 0])
-                av = int(alternatives[k, r, c, 1])
-                if au == bu and av == bv:
-                    continue
-                s = _sad_at(cur, prev, x0, y0, ny, nx, au, av)
-                if s < best:
-                    best = s
-                    bu, bv = au, av
-                    su, sv = float(au), float(av)
+            bu, bv, best, won = _best_candidate(
+                cur, prev, (x0, y0, nx, ny), (bu, bv, best), alternatives, r, c
+            )
+            if won:  # a candidate brings no sub-pixel part of its own
+                su, sv = float(bu), float(bv)
             vec[r, c, 0] = bu
             vec[r, c, 1] = bv
             sad_out[r, c] = best
@@ -317,18 +329,10 @@ def diamond_blocks(
             x0, y0, nx, ny = _extent(r, c, n, h, w)
             bu = int(vec[r, c, 0])
             bv = int(vec[r, c, 1])
-            sad = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv)
-            frozen = False
-            for k in range(alternatives.shape[0]):
-                au = int(alternatives[k, r, c, 0])
-                av = int(alternatives[k, r, c, 1])
-                if au == bu and av == bv:
-                    continue
-                s = _sad_at(cur, prev, x0, y0, ny, nx, au, av)
-                if s < sad:
-                    sad = s
-                    bu, bv = au, av
-                    frozen = True
+            own = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv)
+            bu, bv, sad, frozen = _best_candidate(
+                cur, prev, (x0, y0, nx, ny), (bu, bv, own), alternatives, r, c
+            )
             settled = not frozen  # with no look at all, whether it kept its own vector
             looked = False
             pu = mu = pv = mv = 0.0
