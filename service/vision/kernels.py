@@ -9,8 +9,9 @@ does the same arithmetic with none of it, and releases the GIL while it runs (th
 and the HTTP endpoint stay responsive beside it). A spot's window is a few hundred pixels too,
 and most seeds fail one of its tests early.
 
-The kernels compute exactly what the docstrings say, per block, with float64 sums; they are
-not Python loops. Compiled code is cached beside this module (or in ``NUMBA_CACHE_DIR``),
+The kernels compute what their docstrings say, per block: pixel sums in float32 (as the
+whole-frame passes did, in another order), the per-block algebra in float64. They are not
+Python loops. Compiled code is cached beside this module (or in ``NUMBA_CACHE_DIR``),
 so only the first start after an install pays the compilation (a few seconds).
 """
 
@@ -90,8 +91,8 @@ def _best_candidate(
     r: int,
     c: int,
 ) -> tuple[int, int, float, bool]:
-    """The block's (x0, y0, nx, ny) vector of lowest SAD: ``start`` (u, v, its SAD) or the
-    first alternative (k, rows, cols, 2) lower still; and whether an alternative won."""
+    """The block's (x0, y0, nx, ny) vector of lowest SAD: ``start`` (u, v, its SAD) or an
+    alternative (k, rows, cols, 2) below the best so far, in order; and whether one won."""
     x0, y0, nx, ny = block
     bu, bv, sad = start
     won = False
@@ -138,7 +139,9 @@ def refine_blocks(
        fetch's SAD is above the winner's the block goes back to the winner, the step not
        taken;
     3. the SAD of the last fetch (the one the last step started from; the winner's where it
-       went back) and the SADs one pixel away from it, in the order +u, -u, +v, -v.
+       went back) and the SADs of the frame of last fetches shifted by a pixel, in the order
+       +u, -u, +v, -v: exact inside each block, its one-pixel rim borrowing the neighbour's
+       fetch (the same in a smooth field; the distinctness weights were tuned on this).
 
     Returns the sub-pixel vectors (rows, cols, 2), the SAD at the last fetch (no more than
     the winner's) and the four SADs around it (4, rows, cols).
