@@ -1280,8 +1280,14 @@ class _Run:
         from service.camera.synthetic import SyntheticSource  # noqa: PLC0415
         from service.vehicle.dryrun import DryRunVehicle  # noqa: PLC0415
         from service.vehicle.mavsdk_adapter import MavsdkVehicle  # noqa: PLC0415
+        from service.vision.kernels import warm_up  # noqa: PLC0415
 
         opts, spec = self.opts, self.spec
+        # The vision kernels compile on the first run after an install (seconds, longer on a
+        # busy machine): before the vehicle takes off, not while the intruder closes in.
+        self.stage = "compiling the vision kernels"
+        await asyncio.to_thread(warm_up)
+        self.stage = "starting the vehicle"
         async with contextlib.AsyncExitStack() as stack:
             sim, url = self._start_sim(stack)
             run_cfg = service_config(self.cfg, url=url, recording_dir=recording_dir)

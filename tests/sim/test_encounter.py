@@ -335,3 +335,23 @@ async def test_closed_loop_encounter_keeps_separation(tmp_path: Path) -> None:
     # The recording was kept where asked, and it holds what the judge read.
     records = list(read_records(kept / f"encounter-{spec.seed}-{spec.index}"))
     assert {"tracks", "telemetry", "state", "command"} <= {r.get("type") for r in records}
+
+
+async def test_the_kernels_compile_before_the_vehicle_takes_off(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The runner compiles the vision kernels before it starts the vehicle, so that a first
+    run's compilation (seconds) does not eat into the encounter: a compile that fails ends the
+    run there, reported, with no frame flown."""
+    from service.vision import kernels
+
+    def broken() -> None:
+        raise RuntimeError("no compiler")
+
+    monkeypatch.setattr(kernels, "warm_up", broken)
+    spec = make_encounter(CLOSED_LOOP_SEED, CLOSED_LOOP_INDEX, compact=True)
+    result = await run_encounter(spec, Config(), RunOptions(timeout_s=30.0), world=World(0))
+    assert result.error is not None
+    assert result.error.startswith("compiling the vision kernels"), result.error
+    assert result.frames == 0
+    assert not result.intruder_appeared
