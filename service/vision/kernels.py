@@ -309,6 +309,20 @@ def search_blocks(
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
+def _around(
+    cur: F32, prev: F32, block: tuple[int, int, int, int], u: int, v: int
+) -> tuple[float, float, float, float]:
+    """The block's (x0, y0, nx, ny) SADs one pixel from (u, v): +u, -u, +v, -v."""
+    x0, y0, nx, ny = block
+    return (
+        _sad_at(cur, prev, x0, y0, ny, nx, u + 1, v),
+        _sad_at(cur, prev, x0, y0, ny, nx, u - 1, v),
+        _sad_at(cur, prev, x0, y0, ny, nx, u, v + 1),
+        _sad_at(cur, prev, x0, y0, ny, nx, u, v - 1),
+    )
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def diamond_blocks(
     cur: F32, prev: F32, vec: I32, alternatives: I32, n: int, steps: int, limit: int
 ) -> tuple[I32, F32, F32, NDArray[np.bool_]]:
@@ -344,10 +358,7 @@ def diamond_blocks(
                     settled = False
                     continue
                 looked = True
-                pu = _sad_at(cur, prev, x0, y0, ny, nx, bu + 1, bv)
-                mu = _sad_at(cur, prev, x0, y0, ny, nx, bu - 1, bv)
-                pv = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv + 1)
-                mv = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv - 1)
+                pu, mu, pv, mv = _around(cur, prev, (x0, y0, nx, ny), bu, bv)
                 low = min(pu, mu, pv, mv)
                 settled = not low < sad
                 if settled:
@@ -364,10 +375,7 @@ def diamond_blocks(
                 bv = min(max(bv, -limit), limit)
                 sad = low
             if not (looked and settled):  # the last look moved it, or none was taken
-                pu = _sad_at(cur, prev, x0, y0, ny, nx, bu + 1, bv)
-                mu = _sad_at(cur, prev, x0, y0, ny, nx, bu - 1, bv)
-                pv = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv + 1)
-                mv = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv - 1)
+                pu, mu, pv, mv = _around(cur, prev, (x0, y0, nx, ny), bu, bv)
             out[r, c, 0] = bu
             out[r, c, 1] = bv
             sad_out[r, c] = sad
