@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from service.config import EgoMotionConfig
 from service.messages import EgoMotion
+from service.vision import kernels
 from service.vision.numeric import inverse, median
 
 F32 = NDArray[np.float32]
@@ -42,6 +43,7 @@ _SPREAD_AFFINE = 0.08
 _SPREAD_SIMILARITY = 0.02
 _GROUP_GAP = 2  # blocks: agreeing blocks this close belong to one spatial group
 _GROUP_FRACTION = 0.3  # of the agreeing blocks: a group this small may be an object
+_PARAMS = {"translation": 2, "similarity": 4, "affine": 6, "homography": 8}
 
 
 def no_motion(model: str = "none") -> EgoMotion:
@@ -59,58 +61,14 @@ def predict(matrix: F64, xs: NDArray[np.floating], ys: NDArray[np.floating]) -> 
     return np.asarray(xs - px, np.float64), np.asarray(ys - py, np.float64)
 
 
-def _design(xs: F64, ys: F64, px: F64, py: F64, model: str) -> tuple[F64, F64]:
-    """The linear system current -> previous; the homography is linearised as
-    px (h7 x + h8 y + 1) = h1 x + h2 y + h3 (and likewise for py)."""
-    n = len(xs)
-    one, zero = np.ones(n), np.zeros(n)
-    if model == "translation":
-        rows_x = np.stack([one, zero], axis=1)
-        rows_y = np.stack([zero, one], axis=1)
-        return np.concatenate([rows_x, rows_y]), np.concatenate([px - xs, py - ys])
-    if model == "similarity":
-        rows_x = np.stack([xs, -ys, one, zero], axis=1)
-        rows_y = np.stack([ys, xs, zero, one], axis=1)
-    elif model == "affine":
-        rows_x = np.stack([xs, ys, one, zero, zero, zero], axis=1)
-        rows_y = np.stack([zero, zero, zero, xs, ys, one], axis=1)
-    else:
-        rows_x = np.stack([xs, ys, one, zero, zero, zero, -xs * px, -ys * px], axis=1)
-        rows_y = np.stack([zero, zero, zero, xs, ys, one, -xs * py, -ys * py], axis=1)
-    return np.concatenate([rows_x, rows_y]), np.concatenate([px, py])
-
-
-def _to_matrix(params: F64, model: str) -> F64:
-    if model == "translation":
-        tx, ty = params
-        return np.array([[1.0, 0.0, tx], [0.0, 1.0, ty], [0.0, 0.0, 1.0]])
-    if model == "similarity":
-        a, b, tx, ty = params
-        return np.array([[a, -b, tx], [b, a, ty], [0.0, 0.0, 1.0]])
-    if model == "affine":
-        return np.append(params, [0.0, 0.0, 1.0]).reshape(3, 3)
-    return np.append(params, 1.0).reshape(3, 3)
-
-
-def _solve(a: F64, b: F64, w: F64, model: str) -> F64 | None:
-    """Weighted least squares by the normal equations (a few hundred rows, 2-8 unknowns);
-    None when degenerate."""
-    aw = a * np.concatenate([w, w])[:, None]
-    try:
-        params = np.linalg.solve(a.T @ aw, aw.T @ b)
-    except np.linalg.LinAlgError:
-        return None
-    if not np.isfinite(params).all():
-        return None
-    return _to_matrix(params, model)
-
-
 def _hypotheses(nx: F64, ny: F64, npx: F64, npy: F64, prior: F64 | None) -> F64:
     """(k, 3, 3) candidate models: the prior, the median translation, three-block affines."""
     out = [IDENTITY.copy()]
     if prior is not None:
         out.append(prior)
-    out.append(_to_matrix(np.array([median(npx - nx), median(npy - ny)]), "translation"))
+    shift = IDENTITY.copy()
+    shift[0, 2], shift[1, 2] = median(npx - nx), median(npy - ny)  # the median translation
+    out.append(shift)
     picks = _picks(len(nx))
     m = np.stack([nx[picks], ny[picks], np.ones_like(nx[picks])], axis=-1)  # (k, 3, 3)
     det = np.linalg.det(m)
@@ -138,11 +96,8 @@ def _picks(n: int) -> NDArray[np.intp]:
 
 def _residuals(hs: F64, nx: F64, ny: F64, npx: F64, npy: F64) -> F64:
     """(k, n) residual distance of every block under each of k models."""
-    den = hs[:, 2, 0, None] * nx + hs[:, 2, 1, None] * ny + hs[:, 2, 2, None]
-    den = np.where(np.abs(den) > 1e-9, den, 1e-9)
-    ex = (hs[:, 0, 0, None] * nx + hs[:, 0, 1, None] * ny + hs[:, 0, 2, None]) / den - npx
-    ey = (hs[:, 1, 0, None] * nx + hs[:, 1, 1, None] * ny + hs[:, 1, 2, None]) / den - npy
-    return np.asarray(np.hypot(ex, ey), np.float64)
+    c = np.ascontiguousarray
+    return kernels.model_residuals(c(hs), c(nx), c(ny), c(npx), c(npy))
 
 
 def _spread(nx: F64, ny: F64, w: F64) -> float:
@@ -186,22 +141,10 @@ class _Fit:
         nx, ny, npx, npy = self.nx, self.ny, self.npx, self.npy
         n_in = int(inlier.sum())
         model = _model_for(_spread(nx[inlier], ny[inlier], np.ones(n_in)), n_in, self.cfg.model)
-        a, b = _design(nx, ny, npx, npy, model)
-        w = self.w0 * inlier
-        h_norm = start
-        resid = _residuals(h_norm[None], nx, ny, npx, npy)[0]
-        for _ in range(self.cfg.iterations):
-            solved = _solve(a, b, w, model)
-            if solved is None:
-                break
-            h_norm = solved
-            last, resid = resid, _residuals(h_norm[None], nx, ny, npx, npy)[0]
-            if float(np.abs(resid - last).max()) < _CONVERGED:
-                break  # no block's residual moved: the weights would not change either
-            # Huber inside the cut-off (full weight, then falling as 1/r), nothing beyond it:
-            # an object or a mismatch loses all pull on the fit.
-            w = self.w0 * np.where(resid <= self.huber, 1.0, self.huber / np.maximum(resid, 1e-12))
-            w *= resid <= self.cut
+        h_norm, resid = kernels.fit_model(
+            nx, ny, npx, npy, self.w0, inlier, np.ascontiguousarray(start, np.float64),
+            _PARAMS[model], self.cfg.iterations, self.huber, self.cut, _CONVERGED,
+        )  # fmt: skip
         return h_norm, resid, model
 
 

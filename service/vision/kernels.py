@@ -1,5 +1,5 @@
-"""Compiled kernels (numba): the block flow's search on each pyramid level, and the growth of
-one appearance seed into its spot.
+"""Compiled kernels (numba): the block flow's search on each pyramid level, the growth of one
+appearance seed into its spot, and the ego-motion's reweighted least squares.
 
 Every block needs a handful of SADs at its own vectors and, on the finest level, two or three
 Lucas-Kanade steps and the SADs one pixel around its final match: a few hundred arithmetic
@@ -7,7 +7,8 @@ operations on an 8 x 8 block. As whole-frame numpy/OpenCV passes that is ~40 cal
 fixed cost, not their arithmetic, dominates at 320 x 240; one compiled pass over the blocks
 does the same arithmetic with none of it, and releases the GIL while it runs (the event loop
 and the HTTP endpoint stay responsive beside it). A spot's window is a few hundred pixels too,
-and most seeds fail one of its tests early.
+and most seeds fail one of its tests early. The ego-motion fit solves the normal equations of a
+few hundred blocks, 2-8 unknowns, a few times a frame: numpy's per-call cost again.
 
 The kernels compute what their docstrings say, per block: pixel sums in float32 (as the
 whole-frame passes did, in another order), the per-block algebra in float64. They are not
@@ -417,6 +418,178 @@ def block_tensor(cur: F32, gx: F32, gy: F32, n: int, h: int, w: int) -> F32:
     return out
 
 
+# --- the ego-motion fit: residuals and iteratively reweighted least squares -------------------
+
+# The models by number of parameters (``fit_model``'s ``params``): 2 translation, 4 similarity,
+# 6 affine, 8 homography.
+
+
+@numba.njit(cache=True, nogil=True)
+def model_residuals(
+    hs: NDArray[np.float64],
+    nx: NDArray[np.float64],
+    ny: NDArray[np.float64],
+    npx: NDArray[np.float64],
+    npy: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """(k, n) distance between where each of the k models ``hs`` (k, 3, 3) maps the points
+    (``nx``, ``ny``) and where they were (``npx``, ``npy``); a denominator within 1e-9 of zero
+    counts as 1e-9."""
+    k, n = hs.shape[0], nx.size
+    out = np.empty((k, n), np.float64)
+    for m in range(k):
+        h = hs[m]
+        for i in range(n):
+            x, y = nx[i], ny[i]
+            den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+            if not abs(den) > 1e-9:
+                den = 1e-9
+            ex = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den - npx[i]
+            ey = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den - npy[i]
+            out[m, i] = np.hypot(ex, ey)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows(
+    params: int,
+    x: float,
+    y: float,
+    px: float,
+    py: float,
+    rx: NDArray[np.float64],
+    ry: NDArray[np.float64],
+) -> tuple[float, float]:
+    """The two rows (``rx``, ``ry``, filled) and right-hand sides of one point's equations
+    current -> previous; the homography linearised as px (h7 x + h8 y + 1) = h1 x + h2 y + h3."""
+    rx[:] = 0.0
+    ry[:] = 0.0
+    if params == 2:
+        rx[0] = 1.0
+        ry[1] = 1.0
+        return px - x, py - y
+    if params == 4:
+        rx[0], rx[1], rx[2] = x, -y, 1.0
+        ry[0], ry[1], ry[3] = y, x, 1.0
+        return px, py
+    rx[0], rx[1], rx[2] = x, y, 1.0
+    ry[3], ry[4], ry[5] = x, y, 1.0
+    if params == 8:
+        rx[6], rx[7] = -x * px, -y * px
+        ry[6], ry[7] = -x * py, -y * py
+    return px, py
+
+
+@numba.njit(cache=True, nogil=True)
+def _solve_in_place(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+    """Solve ``a`` p = ``b`` by Gaussian elimination with partial pivoting (as LAPACK's gesv),
+    leaving p in ``b``; False when a pivot is zero or the solution is not finite."""
+    p = b.size
+    for col in range(p):
+        pivot = col
+        for r in range(col + 1, p):
+            if abs(a[r, col]) > abs(a[pivot, col]):
+                pivot = r
+        if a[pivot, col] == 0.0:
+            return False
+        if pivot != col:
+            for c in range(p):
+                a[col, c], a[pivot, c] = a[pivot, c], a[col, c]
+            b[col], b[pivot] = b[pivot], b[col]
+        for r in range(col + 1, p):
+            f = a[r, col] / a[col, col]
+            for c in range(col, p):
+                a[r, c] -= f * a[col, c]
+            b[r] -= f * b[col]
+    for r in range(p - 1, -1, -1):
+        total = b[r]
+        for c in range(r + 1, p):
+            total -= a[r, c] * b[c]
+        b[r] = total / a[r, r]
+    return bool(np.isfinite(b).all())
+
+
+@numba.njit(cache=True, nogil=True)
+def _matrix(params: int, q: NDArray[np.float64]) -> NDArray[np.float64]:
+    h = np.eye(3)
+    if params == 2:
+        h[0, 2], h[1, 2] = q[0], q[1]
+    elif params == 4:
+        h[0, 0], h[0, 1], h[0, 2] = q[0], -q[1], q[2]
+        h[1, 0], h[1, 1], h[1, 2] = q[1], q[0], q[3]
+    else:
+        h[0, 0], h[0, 1], h[0, 2] = q[0], q[1], q[2]
+        h[1, 0], h[1, 1], h[1, 2] = q[3], q[4], q[5]
+        if params == 8:
+            h[2, 0], h[2, 1] = q[6], q[7]
+    return h
+
+
+@numba.njit(cache=True, nogil=True)
+def fit_model(
+    nx: NDArray[np.float64],
+    ny: NDArray[np.float64],
+    npx: NDArray[np.float64],
+    npy: NDArray[np.float64],
+    w0: NDArray[np.float64],
+    inlier: NDArray[np.bool_],
+    start: NDArray[np.float64],
+    params: int,
+    iterations: int,
+    huber: float,
+    cut: float,
+    converged: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Iteratively reweighted least squares of the model with ``params`` parameters mapping the
+    points (``nx``, ``ny``) to (``npx``, ``npy``), from ``start`` (3 x 3): (matrix, residual of
+    every point). The first solve weighs the ``inlier`` points by ``w0``; each later one by
+    ``w0`` times a Huber weight on the last residual (1 up to ``huber``, then ``huber`` / r),
+    nothing beyond ``cut``. Up to ``iterations`` solves; it stops early once a solve moves no
+    residual by ``converged`` or more, or when the system is degenerate (the last matrix
+    stands)."""
+    n = nx.size
+    w = np.empty(n, np.float64)
+    for i in range(n):
+        w[i] = w0[i] if inlier[i] else 0.0
+    h = start.copy()
+    resid = model_residuals(h.reshape(1, 3, 3), nx, ny, npx, npy)[0]
+    ata = np.empty((params, params), np.float64)
+    atb = np.empty(params, np.float64)
+    rx = np.empty(params, np.float64)
+    ry = np.empty(params, np.float64)
+    for _ in range(iterations):
+        ata[:] = 0.0
+        atb[:] = 0.0
+        for i in range(n):
+            wi = w[i]
+            if wi == 0.0:
+                continue
+            bx, by = _rows(params, nx[i], ny[i], npx[i], npy[i], rx, ry)
+            for r in range(params):
+                wx, wy = wi * rx[r], wi * ry[r]
+                atb[r] += wx * bx + wy * by
+                for c in range(r, params):  # the upper triangle; mirrored below
+                    ata[r, c] += wx * rx[c] + wy * ry[c]
+        for r in range(1, params):
+            for c in range(r):
+                ata[r, c] = ata[c, r]
+        if not _solve_in_place(ata, atb):
+            break
+        h = _matrix(params, atb)
+        last = resid
+        resid = model_residuals(h.reshape(1, 3, 3), nx, ny, npx, npy)[0]
+        moved = 0.0
+        for i in range(n):
+            moved = max(moved, abs(resid[i] - last[i]))
+        if moved < converged:
+            break
+        for i in range(n):
+            r = resid[i]
+            wh = 1.0 if r <= huber else huber / max(r, 1e-12)
+            w[i] = w0[i] * wh if r <= cut else 0.0
+    return h, resid
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the block flow
     passes, so that the first frame does not pay for it: a service calls this at start."""
@@ -428,6 +601,10 @@ def warm_up() -> None:
     search_blocks(image, image, n, 1, none)
     diamond_blocks(image, image, vec, none, n, 1, 2)
     refine_blocks(image, image, vec, none, image, image, means, n, 1, 0.05, 1.5, 0.5)
+    pts = np.zeros(9, np.float64)
+    for params in (2, 4, 6, 8):
+        fit_model(pts, pts, pts, pts, pts, pts > 0, np.eye(3), params, 1, 1.0, 2.0, 1e-5)
+    model_residuals(np.eye(3).reshape(1, 3, 3), pts, pts, pts, pts)
     spots = np.zeros((9, 9), np.uint8)
     grow_spot(spots, spots, spots, 4, 4, 1.0, 3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
 

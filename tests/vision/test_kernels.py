@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.config import AppearanceConfig, FlowConfig
+from service.config import AppearanceConfig, EgoMotionConfig, FlowConfig
 from service.vision import kernels
 from service.vision.appearance import find_candidates
 from service.vision.blockflow import block_flow
+from service.vision.egomotion import fit_egomotion
 
 F32 = NDArray[np.float32]
 I32 = NDArray[np.int32]
@@ -194,7 +195,15 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
     with a spot through the appearance cue compile no new kernel specialisation: the first
     frame of a service pays nothing."""
     kernels.warm_up()
-    names = ("block_tensor", "search_blocks", "diamond_blocks", "refine_blocks", "grow_spot")
+    names = (
+        "block_tensor",
+        "search_blocks",
+        "diamond_blocks",
+        "refine_blocks",
+        "grow_spot",
+        "fit_model",
+        "model_residuals",
+    )
     compiled = {name: len(getattr(kernels, name).signatures) for name in names}
     prev, cur = _image(60, 84, seed=12), _image(60, 84, seed=13)
     block_flow(prev, cur, FlowConfig())
@@ -202,6 +211,11 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
     sky = np.full((120, 160), 180, np.uint8)
     sky[60:64, 80:84] = 90
     assert find_candidates(sky, AppearanceConfig())  # the spot went through grow_spot
+    xs, ys = np.arange(8, 320, 16, dtype=np.float32), np.arange(8, 240, 16, dtype=np.float32)
+    u = np.full((len(ys), len(xs)), 1.5, np.float32)
+    weight = np.ones_like(u)
+    prior = np.eye(3)
+    assert fit_egomotion(u, u, weight, xs, ys, EgoMotionConfig(), norm_px=200.0, prior=prior).valid
     after = {name: len(getattr(kernels, name).signatures) for name in compiled}
     assert after == compiled
 
@@ -244,3 +258,107 @@ def test_grow_rejects_streaks_bands_and_texture() -> None:
     assert not _grow(band, 20, 19)[0]
     assert not _grow(textured, 20, 20)[0]
     assert not _grow(np.zeros((40, 40), np.uint8), 20, 20)[0]
+
+
+# --- the ego-motion fit ----------------------------------------------------------------------
+
+
+def _mapped(
+    h: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+    return (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
+
+
+_HOMOGRAPHY = np.array([[1.02, 0.03, 0.05], [-0.02, 0.99, -0.04], [0.04, -0.03, 1.0]])
+
+
+def _points(n: int, seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-1.0, 1.0, n), rng.uniform(-0.75, 0.75, n)
+
+
+def test_model_residuals_are_the_distances_each_model_leaves() -> None:
+    """Per model and point, the distance between the mapped point and its partner, against the
+    formula evaluated in numpy; a point the model sends to infinity counts with 1e-9."""
+    x, y = _points(30, seed=1)
+    px, py = _mapped(_HOMOGRAPHY, x, y)
+    shifted = np.eye(3)
+    shifted[0, 2] = 0.1
+    out = kernels.model_residuals(np.stack([_HOMOGRAPHY, np.eye(3), shifted]), x, y, px, py)
+    assert out.shape == (3, 30)
+    np.testing.assert_allclose(out[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(out[1], np.hypot(x - px, y - py), rtol=1e-12)
+    np.testing.assert_allclose(out[2], np.hypot(x + 0.1 - px, y - py), rtol=1e-12)
+    at_infinity = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    zero, one = np.zeros(1), np.ones(1)
+    far = kernels.model_residuals(at_infinity[None], zero, zero, one, one)
+    assert far[0, 0] == pytest.approx(np.sqrt(2.0))  # (0 / 1e-9 - 1, 0 / 1e-9 - 1)
+
+
+@pytest.mark.parametrize("params", [2, 4, 6, 8])
+def test_fit_model_recovers_each_model_exactly(params: int) -> None:
+    """Noise-free points of a translation, a similarity, an affine map and a homography: each
+    model is recovered to rounding from the identity, with residuals of zero."""
+    truth = {
+        2: np.array([[1.0, 0.0, 0.07], [0.0, 1.0, -0.03], [0.0, 0.0, 1.0]]),
+        4: np.array([[1.01, -0.02, 0.07], [0.02, 1.01, -0.03], [0.0, 0.0, 1.0]]),
+        6: np.array([[1.01, 0.04, 0.07], [-0.02, 0.98, -0.03], [0.0, 0.0, 1.0]]),
+        8: _HOMOGRAPHY,
+    }[params]
+    x, y = _points(60, seed=2)
+    px, py = _mapped(truth, x, y)
+    w0 = np.ones(60)
+    h, resid = kernels.fit_model(x, y, px, py, w0, w0 > 0, np.eye(3), params, 10, 0.01, 0.1, 1e-12)
+    np.testing.assert_allclose(h, truth, atol=1e-9)
+    np.testing.assert_allclose(resid, 0.0, atol=1e-9)
+
+
+def test_fit_model_agrees_with_numpy_weighted_least_squares() -> None:
+    """One solve (one iteration) on noisy points with uneven weights is numpy's weighted least
+    squares of the linearised homography, and leaves out the points not inlying."""
+    x, y = _points(80, seed=3)
+    px, py = _mapped(_HOMOGRAPHY, x, y)
+    rng = np.random.default_rng(4)
+    px, py = px + rng.normal(0.0, 0.01, 80), py + rng.normal(0.0, 0.01, 80)
+    w0 = rng.uniform(0.2, 1.0, 80)
+    inlier = rng.random(80) > 0.2
+    h, _ = kernels.fit_model(x, y, px, py, w0, inlier, np.eye(3), 8, 1, 1.0, 2.0, 0.0)
+    zero, one = np.zeros(80), np.ones(80)
+    a = np.concatenate([
+        np.stack([x, y, one, zero, zero, zero, -x * px, -y * px], axis=1),
+        np.stack([zero, zero, zero, x, y, one, -x * py, -y * py], axis=1),
+    ])  # fmt: skip
+    sw = np.sqrt(np.concatenate([w0 * inlier, w0 * inlier]))
+    q = np.linalg.lstsq(a * sw[:, None], np.concatenate([px, py]) * sw, rcond=None)[0]
+    np.testing.assert_allclose(h, np.append(q, 1.0).reshape(3, 3), rtol=1e-9, atol=1e-12)
+
+
+def test_fit_model_gives_outliers_no_pull() -> None:
+    """A quarter of the points displaced far (an object, mismatches), all of them inlying at the
+    start: the first solve is pulled off (by 0.07), then the displaced points lie beyond the
+    cut-off, weigh nothing, and the second solve is the background's model exactly."""
+    x, y = _points(80, seed=5)
+    px, py = _mapped(_HOMOGRAPHY, x, y)
+    px[:20] += 0.3
+    w0 = np.ones(80)
+    fits = [
+        kernels.fit_model(x, y, px, py, w0, w0 > 0, np.eye(3), 8, k, 0.02, 0.15, 1e-12)
+        for k in (1, 20)
+    ]
+    assert np.abs(fits[0][0] - _HOMOGRAPHY).max() > 0.05
+    h, resid = fits[1]
+    np.testing.assert_allclose(h, _HOMOGRAPHY, atol=1e-9)
+    assert (resid[:20] > 0.2).all()
+    np.testing.assert_allclose(resid[20:], 0.0, atol=1e-9)
+
+
+def test_fit_model_keeps_its_start_when_nothing_determines_it() -> None:
+    """No inlying point (a singular system): the start and its residuals come back."""
+    x, y = _points(10, seed=6)
+    start = np.eye(3)
+    start[0, 2] = 0.2
+    w0 = np.ones(10)
+    h, resid = kernels.fit_model(x, y, x, y, w0, w0 < 0, start, 8, 4, 1.0, 2.0, 1e-9)
+    np.testing.assert_array_equal(h, start)
+    np.testing.assert_allclose(resid, 0.2)
