@@ -39,13 +39,12 @@ from service.health import HealthServer, Metrics, ServiceStatus
 from service.logs import configure_logging
 from service.messages import Command, CommandKind, FlowField, Frame, Telemetry, Tracks
 from service.recorder import FlightRecorder
-from service.runtime import set_up_frame_path
+from service.runtime import prepare_kernels, set_up_frame_path
 from service.sdnotify import Notifier, watchdog_loop
 from service.sim.scene import CameraPose, Intruder
 from service.stages import act, capture, decide, flow, perceive
 from service.vehicle.base import LinkState, Vehicle
 from service.vehicle.dryrun import DryRunVehicle
-from service.vision.kernels import warm_up
 from service.vision.pipeline import FlowEstimator, Perceiver
 
 log = structlog.get_logger(__name__)
@@ -304,11 +303,16 @@ class App:
         self._install_signals()
         exit_code = 0
         try:
-            # The block flow's compiled kernels: a few seconds on the first start after an
-            # install (then loaded from numba's cache), paid before the first frame is.
+            # The compiled kernels: a few seconds on the first start after an install (then
+            # loaded from numba's cache), paid before the first frame is; then the compiler's
+            # pages, which the frame path never touches, are released.
             began = time.monotonic()
-            await asyncio.to_thread(warm_up)
-            log.info("kernels_ready", seconds=round(time.monotonic() - began, 2))
+            released_mb = await asyncio.to_thread(prepare_kernels)
+            log.info(
+                "kernels_ready",
+                seconds=round(time.monotonic() - began, 2),
+                compiler_mb_released=round(released_mb, 1),
+            )
             self._source = await asyncio.to_thread(
                 self._camera_factory,
                 cfg.camera,

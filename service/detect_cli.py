@@ -19,7 +19,7 @@ from tqdm import tqdm
 from service.camera.offline import open_input
 from service.config import load_config
 from service.messages import Tracks
-from service.runtime import set_up_frame_path
+from service.runtime import prepare_kernels, set_up_frame_path
 from service.vision.pipeline import Pipeline
 
 
@@ -71,6 +71,7 @@ def main(args: argparse.Namespace) -> int:
     if args.fps <= 0:
         raise ValueError(f"--fps: must be positive, got {args.fps}")
     source = open_input(args.input, fps=args.fps)
+    prepare_kernels()  # before the first frame, and with the least memory
     pipeline = Pipeline(cfg.vision, fps=source.fps)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(args.out.name + ".part")

@@ -268,6 +268,8 @@ async def test_a_video_file_runs_to_its_end_and_the_service_stops(tmp_path: Path
     assert events[-1] == "stopped"
     # The compiled kernels are ready before the camera opens: no frame waits for them.
     assert events.index("kernels_ready") < events.index("camera_opened")
+    ready = next(e for e in logs if e["event"] == "kernels_ready")
+    assert ready["compiler_mb_released"] >= 0.0  # what it frees is tests/test_runtime.py's
 
 
 class Camera:
