@@ -7,7 +7,12 @@ Runs the real service (``service.app.App``: every stage, channel, the health ser
 core; vehicle "none") in this process, in two phases of ``--seconds`` each, after a warm-up:
 
 - ``paced``: the synthetic camera (rendered on a `ScriptedFlight`, intruders crossing) at
-  ``--fps`` (30) and ``--width x --height`` (640x480): the service as it runs on a drone.
+  ``--fps`` (30) and ``--width x --height`` (640x480): the service as it runs on a drone. With
+  ``--camera prerendered`` (the default) its frames are rendered before the phase starts, into
+  a file the camera then reads at ``--fps``: a camera's work is done by its sensor and driver,
+  not by a core beside the service, and the renderer (18-52 ms of one core a frame at 640x480)
+  mostly cannot keep up with 30 FPS on a 2-core machine. ``--camera live`` renders each frame
+  as it is read, in a child process.
 - ``max_rate``: an unpaced in-memory camera replaying pre-rendered synthetic frames as fast as
   the capture stage can take them: the latest-wins channels must drop frames, never queue them,
   and the latency must stay bounded; /healthz must stay responsive.
@@ -20,8 +25,8 @@ Measured over the window only (not start-up):
   own hardware (``camera.synthetic_process``). That camera's share (``camera_cpu_percent``: the
   render process and the reading thread) and the rest (``service_cpu_percent``, the /healthz
   client thread's own CPU also taken out) are reported beside it. The target is the service's.
-- ``rss_mb``: peak resident set size of the phase's process (getrusage ru_maxrss; each phase
-  runs in a fresh interpreter). ``camera_rss_mb`` is what opening the camera and its first read
+- ``rss_mb``: peak resident set size of the phase's process (VmHWM; each phase runs in a
+  fresh interpreter). ``camera_rss_mb`` is what opening the camera and its first read
   added (the synthetic world's textures, or the replayed frames), ``service_rss_mb`` the rest.
 - ``fps_in`` / ``fps_processed``: frames captured / decided per second; ``dropped``: frames
   replaced unread in the frame, flow and tracks channels.
@@ -52,17 +57,21 @@ import asyncio
 import dataclasses
 import http.client
 import json
+import math
 import os
 import resource
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from service.app import App, CameraEvents, ScriptedFlight, TelemetryView, open_default_camera
 from service.camera.sources import FrameSource
@@ -83,7 +92,10 @@ WARMUP_S = 2.0
 HEALTHZ_PERIOD_S = 0.05
 REPLAY_FRAMES = 32
 PHASES = ("paced", "max_rate")
+CAMERAS = ("prerendered", "live")
 START_TIMEOUT_S = 60.0
+# Pre-rendered frames beyond the warm-up and the window: the service's start-up reads a few.
+PRERENDER_SLACK_S = 5.0
 
 
 class SampledMetrics(Metrics):
@@ -178,13 +190,89 @@ class ReplaySource:
         return f"replay of {len(self._images)} synthetic frames (unpaced)"
 
 
+class FileFrames:
+    """Frames pre-rendered into a file (``prerender``), read at ``fps`` from the first read on
+    (in a loop, should the file end): a camera whose frames cost the machine nothing but their
+    delivery. Each read copies one frame from the page cache into a fresh array, as a driver
+    hands over a buffer; nothing is held in memory."""
+
+    def __init__(self, path: Path, width: int, height: int, fps: float) -> None:
+        self._fd = os.open(path, os.O_RDONLY)
+        self._shape = (height, width, 3)
+        self._nbytes = height * width * 3
+        self._count = os.fstat(self._fd).st_size // self._nbytes
+        if self._count < 1:
+            os.close(self._fd)
+            raise ValueError(f"{path}: holds no {width}x{height} frame")
+        self.fps = fps
+        self._next = 0
+        self._t0: float | None = None
+        self._closed = False
+
+    def read(self) -> Frame | None:
+        if self._closed:
+            return None
+        now = time.monotonic()
+        if self._t0 is None:
+            self._t0 = now
+        due = self._t0 + self._next / self.fps
+        if due > now:
+            time.sleep(due - now)
+        k = self._next % self._count
+        data = os.pread(self._fd, self._nbytes, k * self._nbytes)
+        image = np.frombuffer(bytearray(data), np.uint8).reshape(self._shape)
+        frame = Frame(self._next, time.monotonic(), True, image, "prerendered")
+        self._next += 1
+        return frame
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            os.close(self._fd)
+
+    def describe(self) -> str:
+        h, w, _ = self._shape
+        return (
+            f"synthetic {w}x{h} @ {self.fps:g} fps (pre-rendered: {self._count} frames read "
+            "from a file, paced)"
+        )
+
+
+def prerender(cfg: CameraConfig, n_frames: int, path: Path, *, progress: bool = False) -> None:
+    """The first ``n_frames`` frames the paced phase's synthetic camera would render (the same
+    `ScriptedFlight`, each frame at its due time ``k / fps``), written to ``path`` one after
+    another as raw (H, W, 3) uint8."""
+    clock = [0.0]
+    source = _unpaced(cfg, ScriptedFlight(cfg, lambda: None, clock=lambda: clock[0]))
+    try:
+        with path.open("wb") as out:
+            for k in tqdm(
+                range(n_frames),
+                desc="pre-rendering the camera",
+                unit="frame",
+                disable=not progress,
+                file=sys.stderr,
+            ):
+                clock[0] = k / cfg.fps
+                frame = source.read()
+                if frame is None:
+                    raise RuntimeError("the synthetic camera gave no frame")
+                out.write(np.ascontiguousarray(frame.image, np.uint8).tobytes())
+    finally:
+        source.close()
+
+
+def _unpaced(cfg: CameraConfig, flight: ScriptedFlight) -> SyntheticSource:
+    """The synthetic camera on ``flight``, rendering in this process as fast as it is read."""
+    return SyntheticSource(
+        cfg, pose=flight.pose, intruders=flight.intruders, seed=cfg.synthetic_seed, pace=False
+    )
+
+
 def _replay_camera(
     cfg: CameraConfig, _on_event: CameraEvents, telemetry: TelemetryView
 ) -> FrameSource:
-    flight = ScriptedFlight(cfg, telemetry)
-    source = SyntheticSource(
-        cfg, pose=flight.pose, intruders=flight.intruders, seed=cfg.synthetic_seed, pace=False
-    )
+    source = _unpaced(cfg, ScriptedFlight(cfg, telemetry))
     images = []
     for _ in range(REPLAY_FRAMES):
         frame = source.read()
@@ -248,14 +336,27 @@ def _cpu_s() -> float:
 
 
 def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    """This process's peak resident set since it started (VmHWM). Not getrusage's ru_maxrss:
+    Linux folds into that the resident set of the process it was forked from as it was at
+    the fork (the benchmark's parent, which pre-renders the camera's frames)."""
+    peak = _status_mb("VmHWM")
+    if math.isnan(peak):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    return peak
 
 
 def _rss_now_mb() -> float:
-    with open("/proc/self/status", encoding="ascii") as status:
-        for line in status:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
+    return _status_mb("VmRSS")
+
+
+def _status_mb(key: str) -> float:
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return float("nan")
 
 
@@ -300,14 +401,24 @@ def _in_window(
     return {stage: s[start.get(stage, 0) : end.get(stage, 0)] for stage, s in samples.items()}
 
 
-async def run_phase(name: str, cfg: Config, seconds: float) -> dict[str, Any]:
-    """Run the service for ``seconds`` after start-up and warm-up, and measure that window."""
+async def run_phase(
+    name: str, cfg: Config, seconds: float, frames_file: Path | None = None
+) -> dict[str, Any]:
+    """Run the service for ``seconds`` after start-up and warm-up, and measure that window.
+    ``frames_file``: the paced phase's camera reads these pre-rendered frames (``prerender``)
+    instead of rendering its own."""
     sources: list[MeteredSource] = []
 
     def camera(c: CameraConfig, on_event: CameraEvents, telemetry: TelemetryView) -> FrameSource:
         before = _rss_now_mb()
-        opener = _replay_camera if name == "max_rate" else open_default_camera
-        sources.append(MeteredSource(opener(c, on_event, telemetry), before))
+        inner: FrameSource
+        if name == "max_rate":
+            inner = _replay_camera(c, on_event, telemetry)
+        elif frames_file is not None:
+            inner = FileFrames(frames_file, c.width, c.height, c.fps)
+        else:
+            inner = open_default_camera(c, on_event, telemetry)
+        sources.append(MeteredSource(inner, before))
         return sources[0]
 
     app = App(cfg, camera=camera, metrics_class=SampledMetrics, handle_signals=False)
@@ -411,7 +522,9 @@ def bench_config(
     return config_from_mapping(with_env_overrides(base, environ), source="bench_service")
 
 
-def _run_child(phase: str, args: argparse.Namespace) -> dict[str, Any]:
+def _run_child(
+    phase: str, args: argparse.Namespace, frames_file: Path | None = None
+) -> dict[str, Any]:
     """One phase in a fresh interpreter: its CPU time and peak RSS are its own."""
     argv = [
         sys.executable,
@@ -430,6 +543,8 @@ def _run_child(phase: str, args: argparse.Namespace) -> dict[str, Any]:
     ]
     if args.cv_threads is not None:
         argv += ["--cv-threads", str(args.cv_threads)]
+    if frames_file is not None:
+        argv += ["--frames-file", str(frames_file)]
     done = subprocess.run(argv, capture_output=True, text=True, check=False, timeout=600)
     if done.returncode != 0:
         raise RuntimeError(f"bench_service phase {phase} failed:\n{done.stderr}")
@@ -474,7 +589,15 @@ def combine_paced(runs: Sequence[dict[str, Any]]) -> tuple[dict[str, Any], dict[
 
 def bench(args: argparse.Namespace) -> dict[str, Any]:
     load = [round(x, 2) for x in os.getloadavg()]
-    paced, spread = combine_paced([_run_child("paced", args) for _ in range(args.repeats)])
+    with tempfile.TemporaryDirectory(prefix="sidestep-bench-", dir=_frames_dir()) as tmp:
+        frames_file: Path | None = None
+        if args.camera == "prerendered":
+            frames_file = Path(tmp) / "frames.raw"
+            cfg = bench_config(args.width, args.height, args.fps, args.cv_threads)
+            n = math.ceil((WARMUP_S + args.seconds + PRERENDER_SLACK_S) * args.fps)
+            prerender(cfg.camera, n, frames_file, progress=sys.stderr.isatty())
+        runs = [_run_child("paced", args, frames_file) for _ in range(args.repeats)]
+    paced, spread = combine_paced(runs)
     phases = {"paced": paced, "max_rate": _run_child("max_rate", args)}
     max_rate = phases["max_rate"]
     top = {k: v for k, v in paced.items() if k not in ("phase", "healthz_ms", "healthz_ms_p99")}
@@ -489,6 +612,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
             "seconds_per_phase": args.seconds,
             "repeats": args.repeats,
             "cv_threads": args.cv_threads,
+            "camera": args.camera,
             "cpu_count": os.cpu_count(),
             "load_avg_start": load,
         },
@@ -497,13 +621,18 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def _frames_dir() -> str | None:
+    """Where the pre-rendered frames go: memory (/dev/shm) where there is, else the temp dir."""
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
 def _report(result: dict[str, Any]) -> str:
     c = result["config"]
     lines = [
         f"sidestep service benchmark: {c['width']}x{c['height']} @ {c['fps']:g} fps, vehicle "
         f"none, {c['seconds_per_phase']:g} s per phase, OpenCV threads "
-        f"{c['cv_threads'] if c['cv_threads'] is not None else 'as configured'}, "
-        f"{c['cpu_count']} cores, load average at start {c['load_avg_start']}",
+        f"{c['cv_threads'] if c['cv_threads'] is not None else 'as configured'}, camera "
+        f"{c['camera']}, {c['cpu_count']} cores, load average at start {c['load_avg_start']}",
     ]
     for phase in result["phases"].values():
         lat, hz, delay = phase["latency_ms"], phase["healthz_ms"], phase["camera_delay_ms"]
@@ -570,7 +699,16 @@ def _parser() -> argparse.ArgumentParser:
         help="the service's vision.threads (OpenCV threads; 0: OpenCV's default) for the run "
         "(default: the configuration's, as the service runs)",
     )
+    p.add_argument(
+        "--camera",
+        choices=CAMERAS,
+        default="prerendered",
+        help="the paced phase's synthetic camera: rendered before the phase and read from a file "
+        "(default: no renderer busy beside the service, as a real camera's work is not), or "
+        "rendered live in a child process",
+    )
     p.add_argument("--phase", choices=PHASES, help=argparse.SUPPRESS)  # internal: one child
+    p.add_argument("--frames-file", type=Path, help=argparse.SUPPRESS)  # internal: its camera
     return p
 
 
@@ -585,7 +723,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.phase is not None:
         configure_logging(LoggingConfig(level="warning"), stream=sys.stderr)
         cfg = bench_config(args.width, args.height, args.fps, args.cv_threads)
-        print(json.dumps(asyncio.run(run_phase(args.phase, cfg, args.seconds))))
+        result = asyncio.run(run_phase(args.phase, cfg, args.seconds, args.frames_file))
+        print(json.dumps(result))
         return 0
     result = bench(args)
     print(json.dumps(result, indent=1) if args.json else _report(result))

@@ -1,13 +1,18 @@
 """tools.bench_service: its configuration takes the service's environment overrides; repeated
-paced runs are summed up by their median run and their spread."""
+paced runs are summed up by their median run and their spread; the pre-rendered camera reads
+back exactly what the synthetic camera renders."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
-from tools.bench_service import bench_config, combine_paced, main
+from service.app import ScriptedFlight
+from service.camera.synthetic import SyntheticSource
+from tools.bench_service import FileFrames, bench_config, combine_paced, main, prerender
 
 
 def test_the_bench_configuration_takes_the_environment_overrides() -> None:
@@ -57,3 +62,44 @@ def test_an_even_number_of_runs_gives_the_lower_middle_run() -> None:
 def test_repeats_below_one_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--repeats", "0"]) == 2
     assert "--repeats must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_the_prerendered_camera_reads_back_the_synthetic_cameras_frames(tmp_path: Path) -> None:
+    """The frames the paced phase's camera would render at their due times (k / fps), written
+    and read back in order, the same images; after the last, the first again; closed, none."""
+    cfg = bench_config(64, 48, 30.0, environ={}).camera
+    path = tmp_path / "frames.raw"
+    prerender(cfg, 3, path)
+    assert path.stat().st_size == 3 * 64 * 48 * 3
+    clock = [0.0]
+    flight = ScriptedFlight(cfg, lambda: None, clock=lambda: clock[0])
+    direct = SyntheticSource(
+        cfg, pose=flight.pose, intruders=flight.intruders, seed=cfg.synthetic_seed, pace=False
+    )
+    expected = []
+    for k in range(3):
+        clock[0] = k / cfg.fps
+        frame = direct.read()
+        assert frame is not None
+        expected.append(frame.image)
+    direct.close()
+    assert not np.array_equal(expected[0], expected[2])  # the camera moved: a real check
+    camera = FileFrames(path, 64, 48, fps=1000.0)  # fast pacing: the test does not wait
+    try:
+        frames = [camera.read() for _ in range(4)]
+        assert all(f is not None for f in frames)
+        assert [f.frame_id for f in frames if f is not None] == [0, 1, 2, 3]
+        for f, image in zip(frames, [*expected, expected[0]], strict=True):
+            assert f is not None
+            np.testing.assert_array_equal(f.image, image)
+        assert "pre-rendered: 3 frames" in camera.describe()
+    finally:
+        camera.close()
+    assert camera.read() is None
+
+
+def test_a_file_without_a_whole_frame_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "short.raw"
+    path.write_bytes(b"\0" * 100)
+    with pytest.raises(ValueError, match="holds no 64x48 frame"):
+        FileFrames(path, 64, 48, fps=30.0)
