@@ -9,7 +9,8 @@ core; vehicle "none") in this process, in two phases of ``--seconds`` each, afte
 - ``paced``: the synthetic camera (rendered on a `ScriptedFlight`, intruders crossing) at
   ``--fps`` (30) and ``--width x --height`` (640x480): the service as it runs on a drone. With
   ``--camera prerendered`` (the default) its frames are rendered before the phase starts, into
-  a file the camera then reads at ``--fps``: a camera's work is done by its sensor and driver,
+  a file (in /dev/shm where they fit in a quarter of the available memory, else the temp
+  directory) the camera then reads at ``--fps``: a camera's work is done by its sensor and driver,
   not by a core beside the service, and the renderer (18-52 ms of one core a frame at 640x480)
   mostly cannot keep up with 30 FPS on a 2-core machine. ``--camera live`` renders each frame
   as it is read, in a child process.
@@ -589,12 +590,13 @@ def combine_paced(runs: Sequence[dict[str, Any]]) -> tuple[dict[str, Any], dict[
 
 def bench(args: argparse.Namespace) -> dict[str, Any]:
     load = [round(x, 2) for x in os.getloadavg()]
-    with tempfile.TemporaryDirectory(prefix="sidestep-bench-", dir=_frames_dir()) as tmp:
+    n = math.ceil((WARMUP_S + args.seconds + PRERENDER_SLACK_S) * args.fps)
+    where = _frames_dir(n * args.width * args.height * 3)
+    with tempfile.TemporaryDirectory(prefix="sidestep-bench-", dir=where) as tmp:
         frames_file: Path | None = None
         if args.camera == "prerendered":
             frames_file = Path(tmp) / "frames.raw"
             cfg = bench_config(args.width, args.height, args.fps, args.cv_threads)
-            n = math.ceil((WARMUP_S + args.seconds + PRERENDER_SLACK_S) * args.fps)
             prerender(cfg.camera, n, frames_file, progress=sys.stderr.isatty())
         runs = [_run_child("paced", args, frames_file) for _ in range(args.repeats)]
     paced, spread = combine_paced(runs)
@@ -621,9 +623,17 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def _frames_dir() -> str | None:
-    """Where the pre-rendered frames go: memory (/dev/shm) where there is, else the temp dir."""
-    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+def _frames_dir(nbytes: int) -> str | None:
+    """Where ``nbytes`` of pre-rendered frames go: memory (/dev/shm) where there is and they take
+    at most a quarter of the memory available, else the temp directory (None: its default)."""
+    shm = "/dev/shm"
+    if not (os.path.isdir(shm) and os.access(shm, os.W_OK)):
+        return None
+    try:
+        available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return None
+    return shm if nbytes <= available // 4 else None
 
 
 def _report(result: dict[str, Any]) -> str:

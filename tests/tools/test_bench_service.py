@@ -4,6 +4,7 @@ back exactly what the synthetic camera renders."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,14 @@ import pytest
 
 from service.app import ScriptedFlight
 from service.camera.synthetic import SyntheticSource
-from tools.bench_service import FileFrames, bench_config, combine_paced, main, prerender
+from tools.bench_service import (
+    FileFrames,
+    _frames_dir,
+    bench_config,
+    combine_paced,
+    main,
+    prerender,
+)
 
 
 def test_the_bench_configuration_takes_the_environment_overrides() -> None:
@@ -103,3 +111,9 @@ def test_a_file_without_a_whole_frame_is_refused(tmp_path: Path) -> None:
     path.write_bytes(b"\0" * 100)
     with pytest.raises(ValueError, match="holds no 64x48 frame"):
         FileFrames(path, 64, 48, fps=30.0)
+
+
+@pytest.mark.skipif(not os.access("/dev/shm", os.W_OK), reason="no writable /dev/shm here")
+def test_prerendered_frames_go_to_memory_only_where_they_fit() -> None:
+    assert _frames_dir(1 << 20) == "/dev/shm"
+    assert _frames_dir(1 << 50) is None  # a petabyte: the temp directory's default instead
