@@ -75,7 +75,7 @@ import numpy as np
 from tqdm import tqdm
 
 from service.app import App, CameraEvents, ScriptedFlight, TelemetryView, open_default_camera
-from service.camera.sources import FrameSource
+from service.camera.sources import FrameSource, Pacer
 from service.camera.synthetic import SyntheticSource
 from service.config import (
     CameraConfig,
@@ -206,19 +206,14 @@ class FileFrames:
             os.close(self._fd)
             raise ValueError(f"{path}: holds no {width}x{height} frame")
         self.fps = fps
+        self._pacer = Pacer(fps)
         self._next = 0
-        self._t0: float | None = None
         self._closed = False
 
     def read(self) -> Frame | None:
         if self._closed:
             return None
-        now = time.monotonic()
-        if self._t0 is None:
-            self._t0 = now
-        due = self._t0 + self._next / self.fps
-        if due > now:
-            time.sleep(due - now)
+        self._pacer.wait(self._next)
         k = self._next % self._count
         data = os.pread(self._fd, self._nbytes, k * self._nbytes)
         image = np.frombuffer(bytearray(data), np.uint8).reshape(self._shape)

@@ -31,7 +31,7 @@ from service.messages import Frame
 SourceKind = Literal["synthetic", "v4l2", "url", "gstreamer", "file"]
 _URL = re.compile(r"^(rtsps?|rtmp|https?|udp|tcp|srt)://", re.IGNORECASE)
 _MAX_FILE_FPS = 1000.0  # beyond this a container's fps field is garbage, not a frame rate
-_REANCHOR_S = 1.0  # a paced file this far behind restarts its schedule instead of bursting
+_REANCHOR_S = 1.0  # a paced reader this far behind restarts its schedule instead of bursting
 
 
 class FrameSource(Protocol):
@@ -163,6 +163,38 @@ class CaptureSource:
         return self._description
 
 
+class Pacer:
+    """A source's schedule at ``fps``: the n-th frame is due n / fps after the first.
+
+    ``wait(n)`` sleeps until frame n is due. A reader more than ``_REANCHOR_S`` behind (it
+    stalled: a paused consumer) restarts the schedule from now, so that it resumes at the rate
+    instead of bursting through the frames it missed. ``clock`` and ``sleep`` are injectable so
+    that pacing is testable without timing; ``t0`` is the schedule's start (None before the
+    first wait).
+    """
+
+    def __init__(
+        self,
+        fps: float,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.fps = fps
+        self._clock = clock
+        self._sleep = sleep
+        self.t0: float | None = None
+
+    def wait(self, n: int) -> None:
+        now = self._clock()
+        if self.t0 is None:
+            self.t0 = now
+        due = self.t0 + n / self.fps
+        if now - due > _REANCHOR_S:
+            self.t0 = now - n / self.fps
+        elif due > now:
+            self._sleep(due - now)
+
+
 class VideoFileSource:
     """A video file, delivered at its own frame rate (``pace``) or as fast as it decodes.
 
@@ -185,7 +217,6 @@ class VideoFileSource:
         self._pace = pace
         self._loop = loop
         self._clock = clock
-        self._sleep = sleep
         if not self._path.exists():
             raise SourceError(f"{self._path}: no such video file")
         if self._path.is_dir():
@@ -202,7 +233,7 @@ class VideoFileSource:
         self._width = int(self._pending.shape[1])
         self._height = int(self._pending.shape[0])
         self._next_id = 0
-        self._t0: float | None = None
+        self._pacer = Pacer(self.fps, clock, sleep)
         self._ended = False
 
     def _open(self) -> cv2.VideoCapture:
@@ -233,22 +264,11 @@ class VideoFileSource:
             self._ended = True
             return None
         if self._pace:
-            self._wait_until_due()
+            self._pacer.wait(self._next_id)
         t_capture = self._clock()
         frame = Frame(self._next_id, t_capture, True, image, str(self._path))
         self._next_id += 1
         return frame
-
-    def _wait_until_due(self) -> None:
-        now = self._clock()
-        if self._t0 is None:
-            self._t0 = now
-        due = self._t0 + self._next_id / self.fps
-        if now - due > _REANCHOR_S:
-            # The reader stalled (a paused consumer): resume at the file's rate, no burst.
-            self._t0 = now - self._next_id / self.fps
-        elif due > now:
-            self._sleep(due - now)
 
     def close(self) -> None:
         self._ended = True

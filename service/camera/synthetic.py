@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
+from service.camera.sources import Pacer
 from service.config import CameraConfig
 from service.errors import SourceError
 from service.messages import Frame
@@ -38,7 +39,6 @@ if TYPE_CHECKING:
         World,
     )
 
-_REANCHOR_S = 1.0  # this far behind schedule, restart the schedule instead of bursting
 _RENDER_TIMEOUT_S = 30.0  # a frame (or the child's start-up) taking longer: the renderer is stuck
 _CLOSE_TIMEOUT_S = 5.0  # for the child to end after the pipe closes
 _CLK_TCK = float(os.sysconf("SC_CLK_TCK"))  # /proc/<pid>/stat's time unit
@@ -228,8 +228,7 @@ class SyntheticSource:
         )
         self._pace = pace
         self._clock = clock
-        self._sleep = sleep
-        self._t0: float | None = None
+        self._pacer = Pacer(cfg.fps, clock, sleep)
         self._next_id = 0
         self._closed = False
         self.last_truth: tuple[ObjectTruth, ...] = ()
@@ -237,19 +236,12 @@ class SyntheticSource:
     def read(self) -> Frame | None:
         if self._closed:
             return None
-        now = self._clock()
-        if self._t0 is None:
-            self._t0 = now
         if self._pace:
-            due = self._t0 + self._next_id / self._fps
-            if now - due > _REANCHOR_S:
-                self._t0 = now - self._next_id / self._fps
-            elif due > now:
-                self._sleep(due - now)
+            self._pacer.wait(self._next_id)
             t_capture = self._clock()
-            t_s = t_capture - self._t0
+            t_s = t_capture - (self._pacer.t0 or 0.0)
         else:
-            t_capture = now
+            t_capture = self._clock()
             t_s = self._next_id / self._fps
         rendered = self._render(self._intr, self._pose(), self._intruders(t_s), self._appearance)
         self.last_truth = rendered.objects
