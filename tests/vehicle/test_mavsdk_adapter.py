@@ -313,6 +313,10 @@ async def test_stale_setpoint_stops_streaming_and_holds(
     stopped_after_s = time.monotonic() - t_last_s
     assert 0.25 <= stopped_after_s <= 0.6
     await eventually(lambda: flying.telemetry().flight_mode == "HOLD", 3.0, "HOLD in telemetry")
+    # Telemetry may report HOLD before the adapter has confirmed it and logged the command.
+    await eventually(
+        lambda: flying.command_log[-1].command.kind is CommandKind.HOLD, 3.0, "HOLD logged"
+    )
     last = flying.command_log[-1]
     assert last.command == Command(CommandKind.HOLD, reason="setpoint stale")
     assert last.result.ok
