@@ -367,7 +367,7 @@ class App:
                         flow.run(
                             self.frames,
                             self.flows,
-                            FlowEstimator(cfg.vision),
+                            FlowEstimator(cfg.vision, CameraModel.from_config(cfg.camera)),
                             gap_s=cfg.camera.frame_timeout_s,
                             heartbeat=self.heartbeat,
                             metrics=self.metrics,

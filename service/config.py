@@ -74,6 +74,9 @@ class EgoMotionConfig(_Section):
     min_inlier_fraction: float = Field(0.5, gt=0.0, le=1.0)  # of the trusted weight that agrees
     min_weight: float = Field(0.1, ge=0.0, le=1.0)  # block weight that counts as trustworthy
     hold_frames: int = Field(3, ge=0)  # invalid fit: detect with the last valid motion this long
+    # With the camera's intrinsics: a pure rotation competes where the agreeing blocks are too
+    # compact for a homography (it extrapolates right where an affine map bends away).
+    rotation: bool = True
 
 
 class DetectConfig(_Section):

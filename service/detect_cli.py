@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from service.camera.offline import open_input
 from service.config import load_config
+from service.decision.geometry import CameraModel
 from service.messages import Tracks
 from service.runtime import prepare_kernels, set_up_frame_path
 from service.vision.pipeline import Pipeline
@@ -72,7 +73,9 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--fps: must be positive, got {args.fps}")
     source = open_input(args.input, fps=args.fps)
     prepare_kernels()  # before the first frame, and with the least memory
-    pipeline = Pipeline(cfg.vision, fps=source.fps)
+    # The configured camera's intrinsics (rescaled to the input's frames) let the ego-motion
+    # fit use a pure rotation; footage from another camera wants its own [camera] hfov_deg.
+    pipeline = Pipeline(cfg.vision, fps=source.fps, camera=CameraModel.from_config(cfg.camera))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(args.out.name + ".part")
     bar = tqdm(

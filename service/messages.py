@@ -60,7 +60,7 @@ class EgoMotion:
     frame has too little trustworthy flow (open sky): no motion is invented then.
     """
 
-    model: str  # "affine" | "homography" | "none"
+    model: str  # "translation" | "similarity" | "affine" | "rotation" | "homography" | "none"
     matrix: NDArray[np.float64]
     valid: bool
     support: float  # fraction of the total block weight that the fit kept as inliers

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import sys
 import time
@@ -39,6 +40,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from service.config import Config, DetectConfig, VisionConfig, load_config
+from service.decision.geometry import CameraModel
 from service.messages import FlowField, Tracks
 from service.runtime import set_up_frame_path
 from service.vision.pipeline import FlowEstimator, Perceiver
@@ -77,6 +79,7 @@ class EvalSequence:
     group: str  # ego-motion (synthetic) or target class (real)
     fps: float
     frames: Iterable[EvalFrame]
+    camera: CameraModel | None = None  # the intrinsics, where known (the synthetic suite)
 
 
 @dataclass
@@ -165,9 +168,21 @@ def synthetic_sequences(n: int, n_frames: int, width: int, height: int) -> list[
             yield EvalFrame(f.image, tuple(truths))
 
     return [
-        EvalSequence(f"synthetic-{s.seed}-{s.ego_motion}-{s.scene}", s.ego_motion, s.fps, frames(s))
+        EvalSequence(
+            f"synthetic-{s.seed}-{s.ego_motion}-{s.scene}",
+            s.ego_motion,
+            s.fps,
+            frames(s),
+            _suite_camera(s.width, s.height, s.hfov_deg),
+        )
         for s in suite_specs(n, n_frames=n_frames, width=width, height=height)
     ]
+
+
+def _suite_camera(width: int, height: int, hfov_deg: float) -> CameraModel:
+    """The renderer's pinhole camera (square pixels, principal point at the centre)."""
+    f = 0.5 * width / math.tan(math.radians(hfov_deg) / 2.0)
+    return CameraModel(width, height, f, f, (width - 1) / 2.0, (height - 1) / 2.0)
 
 
 def _box(values: Sequence[float]) -> Box:
@@ -327,8 +342,8 @@ def run_sequence(seq: EvalSequence, vision: VisionConfig, keep_samples: int = 0)
     30th frame, frames with a false alarm, frames with a missed object (the first of each run
     of them, so the samples spread over the sequence).
     """
-    flow_est = FlowEstimator(vision)
-    perceiver = Perceiver(vision, seq.fps)
+    flow_est = FlowEstimator(vision, seq.camera)
+    perceiver = Perceiver(vision, seq.fps, seq.camera)
     flows: list[FlowField] = []
     truths: list[tuple[TruthObject, ...]] = []
     samples: list[Sample] = []

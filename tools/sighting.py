@@ -79,7 +79,7 @@ def sighting(index: int, seed: int, cfg: Config) -> Sighting:
     velocity = (cn * v, ce * v, 0.0)
     attitude = (0.0, _PITCH_DEG, mission.heading_deg)
     model = CameraModel.from_config(cam)
-    pipe, memory = Pipeline(cfg.vision, cam.fps), ThreatMemory()
+    pipe, memory = Pipeline(cfg.vision, cam.fps, model), ThreatMemory()
     tracked = rated = 0.0
     false_tracks = false_ratings = 0
     for k in range(int(traj.t_cpa_s * cam.fps)):

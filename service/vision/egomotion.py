@@ -28,6 +28,8 @@ from service.vision.numeric import inverse, median
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
+# A pinhole camera's (fx, fy, cx, cy), input-frame pixels.
+Pinhole = tuple[float, float, float, float]
 
 IDENTITY = np.eye(3)
 _MIN_BLOCKS = 8  # agreeing blocks below which no model is determined with any margin
@@ -43,6 +45,10 @@ _SPREAD_AFFINE = 0.08
 _SPREAD_SIMILARITY = 0.02
 _GROUP_GAP = 2  # blocks: agreeing blocks this close belong to one spatial group
 _GROUP_FRACTION = 0.3  # of the agreeing blocks: a group this small may be an object
+# A rotation is taken with a residual (rms, where both models agree) up to this much larger
+# than the model it replaces, plus a little (the block flow's own noise).
+_ROTATION_RMS_RATIO = 1.2
+_ROTATION_RMS_SLACK_PX = 0.05
 _PARAMS = {"translation": 2, "similarity": 4, "affine": 6, "homography": 8}
 
 
@@ -148,6 +154,57 @@ class _Fit:
         return h_norm, resid, model
 
 
+def rotation_matrix(omega: F64, camera: Pinhole) -> F64:
+    """The homography ``K R K^-1`` of a pure camera rotation ``omega`` (rad, Rodrigues vector
+    in camera axes: x right, y down, z along the optical axis) that maps a current-frame pixel
+    to where the same distant point was in the previous frame."""
+    fx, fy, cx, cy = camera
+    k = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    rot, _ = cv2.Rodrigues(np.asarray(omega, np.float64).reshape(3, 1))
+    h = k @ rot @ inverse(k)
+    return np.asarray(h / h[2, 2], np.float64)
+
+
+def _fit_rotation(  # noqa: PLR0917 - the blocks' arrays, as _Fit has them
+    gx: F64,
+    gy: F64,
+    fu: F64,
+    fv: F64,
+    w0: F64,
+    inlier: NDArray[np.bool_],
+    camera: Pinhole,
+    cfg: EgoMotionConfig,
+) -> tuple[F64, F64]:
+    """(matrix, residual of every block in px) of the pure rotation that best explains the
+    flow of the ``inlier`` blocks: Gauss-Newton with the small-angle Jacobian, Huber weights."""
+    fx, fy, cx, cy = camera
+    xn, yn = (gx - cx) / fx, (gy - cy) / fy
+    # The small-angle flow (x - x_prev, px) of a rotation (wx, wy, wz): linear in it.
+    ju = fx * np.stack([xn * yn, -(1.0 + xn * xn), yn], axis=1)
+    jv = fy * np.stack([1.0 + yn * yn, -xn * yn, -xn], axis=1)
+    omega = np.zeros(3)
+    w = w0 * inlier
+    matrix = IDENTITY.copy()
+    resid = np.hypot(fu, fv)
+    for _ in range(cfg.iterations):
+        pu, pv = predict(matrix, gx, gy)
+        ru, rv = fu - pu, fv - pv
+        a = (ju * w[:, None]).T @ ju + (jv * w[:, None]).T @ jv
+        if abs(np.linalg.det(a)) < 1e-12:
+            break
+        omega = omega + np.linalg.solve(a, (ju * w[:, None]).T @ ru + (jv * w[:, None]).T @ rv)
+        matrix = rotation_matrix(omega, camera)
+        pu, pv = predict(matrix, gx, gy)
+        resid = np.hypot(fu - pu, fv - pv)
+        huber = np.minimum(1.0, cfg.huber_px / np.maximum(resid, 1e-12))
+        w = w0 * huber * ((resid <= 2.0 * cfg.inlier_px) & inlier)
+    return matrix, resid
+
+
+def _rms(values: F64) -> float:
+    return float(np.sqrt(np.mean(values * values))) if values.size else 0.0
+
+
 def _small_groups(
     r: NDArray[np.intp], c: NDArray[np.intp], inlier: NDArray[np.bool_], grid: tuple[int, int]
 ) -> NDArray[np.intp] | None:
@@ -192,12 +249,17 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     *,
     norm_px: float,
     prior: F64 | None = None,
+    camera: Pinhole | None = None,
 ) -> EgoMotion:
     """Fit the configured model to per-block flow (input-frame px) at block centres ``xs, ys``.
 
     ``norm_px`` (e.g. half the frame diagonal) scales coordinates to about [-1, 1] so the normal
     equations stay well conditioned. ``prior`` (last frame's matrix, input-frame pixels) is one
-    more starting hypothesis: the camera's motion changes little from frame to frame. The
+    more starting hypothesis: the camera's motion changes little from frame to frame. With
+    the ``camera``'s intrinsics, where the agreeing blocks are too compact to fix a homography
+    (a few clouds in one corner of the sky), a pure rotation of the camera (three parameters:
+    a homography that stays right far from the blocks it was fitted to, where an affine map
+    bends away) is taken when at least as many blocks agree with it. The
     result's matrix is in input-frame pixels; ``valid`` is False (and the matrix the identity)
     when too few blocks agree on one motion or they cover too small a part of the frame.
     """
@@ -258,6 +320,24 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     n_in = int(inlier.sum())
     matrix = t_inv @ h_norm @ t
     matrix /= matrix[2, 2]
+    if camera is not None and cfg.rotation and model != "homography" and n_in >= _MIN_BLOCKS:
+        rot, resid_px = _fit_rotation(
+            gx[idx], gy[idx], fu[idx], fv[idx], w0, inlier, camera, cfg
+        )  # fmt: skip
+        both = inlier & (resid_px <= cfg.inlier_px)
+        agrees = int((resid_px <= cfg.inlier_px).sum()) >= n_in and both.any()
+        # As many blocks agree and the fit is about as close where both agree: with half the
+        # parameters, the rotation is the better bet away from the blocks (a zoom it cannot
+        # explain, over a patch of ground, shows in the residual well before the count).
+        if (
+            agrees
+            and _rms(resid_px[both])
+            <= _ROTATION_RMS_RATIO * _rms(resid[both] * norm_px) + _ROTATION_RMS_SLACK_PX
+            and np.isfinite(rot).all()
+        ):
+            matrix, resid, model = rot, resid_px / norm_px, "rotation"
+            inlier = resid <= inlier_n
+            n_in = int(inlier.sum())
     in_w = float((w0 * inlier).sum())
     fraction = in_w / max(float(w0.sum()), 1e-12)
     wts = w0 * inlier + 1e-12  # np.average's arithmetic, without its checks

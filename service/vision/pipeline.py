@@ -16,6 +16,7 @@ Both travel with the flow field as a ``CompensatedFlow``; a plain ``FlowField`` 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -35,7 +36,7 @@ from service.vision.detect import (
     change_ratio,
     detect,
 )
-from service.vision.egomotion import fit_egomotion, no_motion, predict
+from service.vision.egomotion import Pinhole, fit_egomotion, no_motion, predict
 from service.vision.extent import block_size_px, refine_extent
 from service.vision.frames import to_gray
 from service.vision.numeric import inverse
@@ -44,6 +45,28 @@ from service.vision.track import TrackerState, predicted_centers, update
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
+
+
+class Camera(Protocol):
+    """A camera's intrinsics (e.g. ``service.decision.geometry.CameraModel``), rescalable to the
+    frames actually delivered."""
+
+    @property
+    def fx_px(self) -> float: ...
+    @property
+    def fy_px(self) -> float: ...
+    @property
+    def cx_px(self) -> float: ...
+    @property
+    def cy_px(self) -> float: ...
+    def scaled_to(self, frame_shape: tuple[int, int]) -> Camera: ...
+
+
+def _pinhole(camera: Camera | None, frame_shape: tuple[int, int]) -> Pinhole | None:
+    if camera is None:
+        return None
+    c = camera.scaled_to(frame_shape)
+    return (c.fx_px, c.fy_px, c.cx_px, c.cy_px)
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,14 +95,21 @@ class _EgoFilter:
     identity: a camera on blank sky sees nothing it could compensate.
     """
 
-    def __init__(self, cfg: EgoMotionConfig) -> None:
+    def __init__(self, cfg: EgoMotionConfig, camera: Camera | None = None) -> None:
         self._cfg = cfg
+        self._camera = camera
+        self._pinhole: tuple[tuple[int, int], Pinhole | None] | None = None
         self._held: F64 | None = None
         self._since_valid = 0
 
     def reset(self) -> None:
         self._held = None
         self._since_valid = 0
+
+    def _intrinsics(self, frame_shape: tuple[int, int]) -> Pinhole | None:
+        if self._pinhole is None or self._pinhole[0] != frame_shape:
+            self._pinhole = (frame_shape, _pinhole(self._camera, frame_shape))
+        return self._pinhole[1]
 
     def fit(self, flow: FlowField) -> EgoMotion:
         h, w = flow.frame_shape
@@ -94,6 +124,7 @@ class _EgoFilter:
             self._cfg,
             norm_px=0.5 * float(np.hypot(h, w)),
             prior=prior,
+            camera=self._intrinsics((h, w)),
         )
         if ego.valid:
             self._held, self._since_valid = ego.matrix, 0
@@ -105,15 +136,19 @@ class _EgoFilter:
 
 
 class FlowEstimator:
-    """Prefilter, block flow, ego-motion and compensated difference of each frame."""
+    """Prefilter, block flow, ego-motion and compensated difference of each frame.
 
-    def __init__(self, cfg: VisionConfig) -> None:
+    ``camera``: the intrinsics of the camera that films, where known (they let the ego-motion
+    fit use a pure rotation: ``fit_egomotion``); rescaled to the frames' size.
+    """
+
+    def __init__(self, cfg: VisionConfig, camera: Camera | None = None) -> None:
         self._cfg = cfg
         self._prev: F32 | None = None
         self._shape: tuple[int, ...] | None = None
         self._last: BlockFlow | None = None
         self._predicted: F32 | None = None
-        self._ego = _EgoFilter(cfg.egomotion)
+        self._ego = _EgoFilter(cfg.egomotion, camera)
         self._scale = 1.0
 
     def reset(self) -> None:
@@ -270,13 +305,13 @@ class Perceiver:
     ego-motion itself from a plain ``FlowField`` (and detects on the flow alone).
     """
 
-    def __init__(self, cfg: VisionConfig, fps: float = 30.0) -> None:
+    def __init__(self, cfg: VisionConfig, fps: float = 30.0, camera: Camera | None = None) -> None:
         self._cfg = cfg
         self._fps = fps
         self._det = DetectorState()
         self._trk = TrackerState()
         self._watch = WatchState()
-        self._ego = _EgoFilter(cfg.egomotion)
+        self._ego = _EgoFilter(cfg.egomotion, camera)
 
     def step(self, flow: FlowField) -> Perception:
         h, w = flow.frame_shape
@@ -374,9 +409,9 @@ def _covered(spot: Detection, objects: tuple[Detection, ...], margin_px: int = 4
 class Pipeline:
     """Flow and perception chained, for offline detection and evaluation."""
 
-    def __init__(self, cfg: VisionConfig, fps: float = 30.0) -> None:
-        self.flow = FlowEstimator(cfg)
-        self.perceive = Perceiver(cfg, fps)
+    def __init__(self, cfg: VisionConfig, fps: float = 30.0, camera: Camera | None = None) -> None:
+        self.flow = FlowEstimator(cfg, camera)
+        self.perceive = Perceiver(cfg, fps, camera)
 
     def step(self, image: NDArray[np.generic], frame_id: int, t_capture: float) -> Perception:
         return self.perceive.step(self.flow.step(image, frame_id, t_capture))

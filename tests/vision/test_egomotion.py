@@ -8,7 +8,7 @@ from numpy.typing import NDArray
 
 from service.config import EgoMotionConfig
 from service.messages import EgoMotion
-from service.vision.egomotion import fit_egomotion, predict
+from service.vision.egomotion import Pinhole, fit_egomotion, predict, rotation_matrix
 
 W, H, BLOCK = 640, 480, 16
 F64 = NDArray[np.float64]
@@ -38,10 +38,18 @@ def _fit(
     v: NDArray[np.float32],
     weight: NDArray[np.float32],
     cfg: EgoMotionConfig | None = None,
+    camera: Pinhole | None = None,
 ) -> EgoMotion:
     xs, ys = _grid()
     return fit_egomotion(
-        u, v, weight, xs, ys, cfg or EgoMotionConfig(), norm_px=0.5 * float(np.hypot(W, H))
+        u,
+        v,
+        weight,
+        xs,
+        ys,
+        cfg or EgoMotionConfig(),
+        norm_px=0.5 * float(np.hypot(W, H)),
+        camera=camera,
     )
 
 
@@ -133,3 +141,59 @@ def test_the_fit_is_deterministic() -> None:
     u, v = _field(_rotation(0.7), noise_px=0.5, seed=3)
     weight = np.random.default_rng(4).uniform(0.1, 0.9, u.shape).astype(np.float32)
     assert np.array_equal(_fit(u, v, weight).matrix, _fit(u, v, weight).matrix)
+
+
+FOCAL = 450.0
+CAMERA: Pinhole = (FOCAL, FOCAL, W / 2, H / 2)
+
+
+def _corner_weights() -> NDArray[np.float32]:
+    """Texture only in the bottom-left corner (a few clouds), too compact for a homography."""
+    weight = np.zeros((H // BLOCK, W // BLOCK), np.float32)
+    weight[-5:, :8] = 0.8
+    return weight
+
+
+def test_the_rotation_homography_is_k_r_k_inverse() -> None:
+    """rotation_matrix of a roll about the optical axis (plus yaw) is the K R K^-1 above."""
+    truth = _rotation(1.2, focal_px=FOCAL)
+    assert np.allclose(rotation_matrix(np.array([0.0, 0.0, np.radians(1.2)]), CAMERA), truth)
+    yawed = _rotation(0.0, focal_px=FOCAL, yaw_deg=0.8)
+    assert np.allclose(rotation_matrix(np.array([0.0, np.radians(0.8), 0.0]), CAMERA), yawed)
+
+
+def test_a_fast_pan_seen_in_one_corner_is_fitted_as_a_rotation() -> None:
+    """Clouds in one corner of a fast pan: an affine map fitted to them bends away from the
+    motion elsewhere (by many pixels at the far corner); with the camera's intrinsics the pure
+    rotation holds over the whole frame."""
+    truth = _rotation(0.6, focal_px=FOCAL, yaw_deg=-1.0)
+    u, v = _field(truth, noise_px=0.1, seed=5)
+    weight = _corner_weights()
+    plain = _fit(u, v, weight)
+    assert plain.valid
+    assert plain.model != "homography"
+    assert _flow_error(plain.matrix, truth) > 5.0
+    ego = _fit(u, v, weight, camera=CAMERA)
+    assert ego.valid
+    assert ego.model == "rotation"
+    assert _flow_error(ego.matrix, truth) < 0.5  # 0.1 px of noise on 40 blocks, extrapolated
+    exact = _fit(*_field(truth), weight, camera=CAMERA)
+    assert _flow_error(exact.matrix, truth) < 1e-3
+    off = _fit(u, v, weight, EgoMotionConfig.model_validate({"rotation": False}), CAMERA)
+    assert off.model == plain.model
+    assert np.array_equal(off.matrix, plain.matrix)
+
+
+def test_a_zoom_is_not_taken_for_a_rotation() -> None:
+    """Forward flight over a compact patch of ground: no rotation explains the expansion, so
+    the model fitted stays the one that does."""
+    truth = _zoom(1.03, 320.0, 240.0)
+    u, v = _field(truth, noise_px=0.1, seed=6)
+    ego = _fit(u, v, _corner_weights(), camera=CAMERA)
+    assert ego.valid
+    assert ego.model != "rotation"
+    xs, ys = _grid()
+    gx, gy = np.meshgrid(xs[:8], ys[-5:])
+    fu, fv = predict(ego.matrix, gx, gy)
+    tu, tv = predict(truth, gx, gy)
+    assert float(np.hypot(fu - tu, fv - tv).max()) < 0.2  # right where it was fitted
