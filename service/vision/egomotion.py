@@ -3,7 +3,9 @@
 The model maps a point of the current frame to where it was in the previous one. The fit starts
 from the best of a few hypotheses (last frame's motion, the median translation and a handful of
 three-block affine samples, scored by how many blocks agree: the count, not the weight, so that
-one heavily textured object cannot outvote a faint background), then refines by iteratively
+one heavily textured object cannot outvote a faint background; and at most an even share of
+them in each cell of a 4 x 4 grid over the frame, so that a compact group, a large target the
+camera follows, cannot outvote a background spread over it), then refines by iteratively
 reweighted least squares with a Huber weight on each block's residual, a cut-off for outliers
 (the objects we look for, parallax, mismatches) and the block's own weight. A pure rotation, a
 zoom about the focus of expansion, a pan and the flow of a planar ground under forward flight
@@ -36,6 +38,7 @@ _MIN_BLOCKS = 8  # agreeing blocks below which no model is determined with any m
 _MAX_FIT_BLOCKS = 400  # a regular subsample keeps the spatial spread; 8 parameters need no more
 _MAX_SCORE_BLOCKS = 128  # the hypotheses are scored on a coarser subsample
 _HYPOTHESES = 24  # three-block affine samples tried
+_SCORE_CELLS = 4  # the hypotheses' score counts blocks in each of 4 x 4 cells up to a share
 _CONVERGED = 5e-5  # normalised units (~0.02 px): IRLS stops once a step moves no residual more
 _SEED = 20240611  # fixed: the fit is a pure function of its input
 # Spread (std of the agreeing blocks' positions along their narrower principal axis, in units
@@ -89,6 +92,22 @@ def _hypotheses(nx: F64, ny: F64, npx: F64, npy: F64, prior: F64 | None) -> F64:
         aff[:, 2, 2] = 1.0
         return np.concatenate([np.stack(out), aff])
     return np.stack(out)
+
+
+def _spread_score(agree: NDArray[np.bool_], flat: NDArray[np.intp], grid: tuple[int, int]) -> F64:
+    """Per hypothesis, the blocks that agree with it (``agree``: hypotheses x blocks, at flat
+    grid indices ``flat``), counting at most an even share of them in each cell of a coarse
+    grid over the frame: a compact group (a large target the camera follows, over a sky with a
+    few faint wisps) cannot outvote a background spread over the frame. Ties go to the plain
+    count."""
+    rows, cols = grid
+    n = _SCORE_CELLS
+    cell = ((flat // cols) * n // rows) * n + (flat % cols) * n // cols
+    k = agree.shape[0]
+    hyp, blk = np.nonzero(agree)
+    counts = np.bincount(hyp * n * n + cell[blk], minlength=k * n * n).reshape(k, n * n)
+    cap = max(2, -(-agree.shape[1] // (n * n)))
+    return np.asarray(np.minimum(counts, cap).sum(axis=1) + 1e-3 * agree.sum(axis=1), np.float64)
 
 
 @functools.lru_cache(maxsize=_MAX_SCORE_BLOCKS + 1)
@@ -284,11 +303,12 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     inlier_n = cfg.inlier_px / norm_px
     prior_n = t @ prior @ t_inv if prior is not None else None
 
-    # Start: the hypothesis most blocks agree with (count, not weight; see the docstring).
+    # Start: the hypothesis most blocks agree with (count, not weight; see the docstring),
+    # spread over the frame.
     sub = slice(None, None, -(-len(nx) // _MAX_SCORE_BLOCKS))
     hyps = _hypotheses(nx[sub], ny[sub], npx[sub], npy[sub], prior_n)
     agree = _residuals(hyps, nx[sub], ny[sub], npx[sub], npy[sub]) <= inlier_n
-    best = int(np.argmax(agree.sum(axis=1)))
+    best = int(np.argmax(_spread_score(agree, idx[sub], u.shape)))
     inlier = _residuals(hyps[best][None], nx, ny, npx, npy)[0] <= inlier_n
     if inlier.sum() < _MIN_BLOCKS:
         return EgoMotion(cfg.model, IDENTITY.copy(), False, 0.0, 0.0)

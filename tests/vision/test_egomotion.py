@@ -197,3 +197,30 @@ def test_a_zoom_is_not_taken_for_a_rotation() -> None:
     fu, fv = predict(ego.matrix, gx, gy)
     tu, tv = predict(truth, gx, gy)
     assert float(np.hypot(fu - tu, fv - tv).max()) < 0.2  # right where it was fitted
+
+
+def test_a_large_followed_target_cannot_outvote_a_sparse_background() -> None:
+    """The camera follows a helicopter over a nearly blank sky: the 48 blocks of its blurred
+    rotor disc sit still in one corner of the frame, while 32 wisps of cloud spread over the
+    frame move 6 px a frame, as they did in the last frame. More blocks agree on the target's
+    motion, but the background is the motion spread over the frame."""
+    rows, cols = H // BLOCK, W // BLOCK
+    u = np.zeros((rows, cols), np.float32)
+    v = np.zeros_like(u)
+    weight = np.zeros_like(u)
+    weight[1:7, 1:9] = 0.3  # the target: 48 blocks, still in the image
+    for r in range(4):
+        for c in range(4):  # two wisps in each cell of a 4 x 4 grid
+            for dr in (1, 5):
+                rr, cc = r * rows // 4 + dr, c * cols // 4 + 9
+                u[rr, cc], weight[rr, cc] = -6.0, 0.6
+    last = np.eye(3)
+    last[0, 2] = 6.0  # the last frame's motion: the wisps' (x_prev = x + 6)
+    xs, ys = _grid()
+    ego = fit_egomotion(
+        u, v, weight, xs, ys, EgoMotionConfig(), norm_px=0.5 * float(np.hypot(W, H)), prior=last
+    )
+    assert ego.valid
+    pu, pv = predict(ego.matrix, xs[4:5], ys[4:5])
+    assert pu[0] == pytest.approx(-6.0, abs=0.2)  # so the target moves 6 px/frame against it
+    assert pv[0] == pytest.approx(0.0, abs=0.2)
