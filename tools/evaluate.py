@@ -8,7 +8,9 @@ from their 5th visible frame, per-object detection rate (detected in at least ha
 counted frames), false alarms per frame, pipeline ms/frame and FPS on one thread, broken down by
 ego-motion. Real suite (../shared/data/svanstrom_visible): the same on real clips, counting a
 labelled target only in frames where it moves at least 1 px/frame relative to the background,
-as estimated from the frames by OpenCV's DIS flow (not by our detector).
+as estimated from the frames by OpenCV's DIS flow (not by our detector). A frame past the end
+of its clip's labels (V_BIRD_015 decodes 329 frames, its label file covers 307) is not scored
+at all: what is reported there is neither a detection nor a false alarm (``unlabelled_frames``).
 
 Reported objects are confirmed tracks detected in the frame. A reported object matches a truth
 box when their boxes overlap after growing the truth box by ``MATCH_MARGIN_PX``; any reported
@@ -70,7 +72,9 @@ class TruthObject:
 @dataclass(frozen=True, slots=True)
 class EvalFrame:
     image: NDArray[np.uint8]
-    truths: tuple[TruthObject, ...]
+    # None: the frame has no label at all (a clip decoding to more frames than its label file
+    # has rows): whatever is reported there is neither a detection nor a false alarm.
+    truths: tuple[TruthObject, ...] | None
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,6 +94,7 @@ class Tally:
     counted: int = 0
     detected: int = 0
     false_alarms: int = 0
+    unlabelled: int = 0  # frames without a label, not scored
     per_object: dict[str, list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
 
     def add(self, other: Tally) -> None:
@@ -97,6 +102,7 @@ class Tally:
         self.counted += other.counted
         self.detected += other.detected
         self.false_alarms += other.false_alarms
+        self.unlabelled += other.unlabelled
         for key, (n, d) in other.per_object.items():
             self.per_object[key][0] += n
             self.per_object[key][1] += d
@@ -111,6 +117,7 @@ class Tally:
             "counted": self.counted,
             "objects": len(objects),
             "false_alarms": self.false_alarms,
+            "unlabelled_frames": self.unlabelled,
         }
 
 
@@ -134,7 +141,12 @@ def reported_boxes(tracks: Tracks) -> list[Box]:
     ]
 
 
-def score_frame(reported: Sequence[Box], truths: Sequence[TruthObject], tally: Tally) -> None:
+def score_frame(
+    reported: Sequence[Box], truths: Sequence[TruthObject] | None, tally: Tally
+) -> None:
+    if truths is None:
+        tally.unlabelled += 1
+        return
     tally.frames += 1
     matched_reports: set[int] = set()
     for truth in truths:
@@ -199,6 +211,12 @@ def _read_boxes(path: Path) -> dict[int, Box]:
                 x, y = float(row["x"]) - 1.0, float(row["y"]) - 1.0
                 boxes[int(row["frame"])] = (x, y, float(row["w"]), float(row["h"]))
     return boxes
+
+
+def _label_rows(path: Path) -> int:
+    """How many frames the label file covers: frames 0 .. n-1 (a row each, present or not)."""
+    with path.open(newline="") as fh:
+        return 1 + max((int(row["frame"]) for row in csv.DictReader(fh)), default=-1)
 
 
 def relative_motion(prev: NDArray[np.uint8], cur: NDArray[np.uint8], box: Box) -> float:
@@ -271,7 +289,7 @@ def _cached_motion(clip: Path, boxes: dict[int, Box]) -> dict[int, float]:
 def real_sequences(data_dir: Path = REAL_DIR) -> list[EvalSequence]:
     clips = sorted(data_dir.glob("*.mp4"))
 
-    def frames(clip: Path, boxes: dict[int, Box]) -> Iterator[EvalFrame]:
+    def frames(clip: Path, boxes: dict[int, Box], rows: int) -> Iterator[EvalFrame]:
         motion = _cached_motion(clip, boxes)
         cap = cv2.VideoCapture(str(clip))
         index = 0
@@ -280,7 +298,7 @@ def real_sequences(data_dir: Path = REAL_DIR) -> list[EvalSequence]:
                 ok, image = cap.read()
                 if not ok:
                     break
-                truths: tuple[TruthObject, ...] = ()
+                truths: tuple[TruthObject, ...] | None = () if index < rows else None
                 box = boxes.get(index)
                 if box is not None:
                     counted = motion.get(index, 0.0) >= MIN_RELATIVE_PX_PER_FRAME
@@ -295,7 +313,8 @@ def real_sequences(data_dir: Path = REAL_DIR) -> list[EvalSequence]:
         label = clip.with_name(clip.stem + "_boxes.csv")
         if label.exists():
             cls = clip.stem.split("_")[1]
-            out.append(EvalSequence(clip.stem, cls, 30.0, frames(clip, _read_boxes(label))))
+            seq = frames(clip, _read_boxes(label), _label_rows(label))
+            out.append(EvalSequence(clip.stem, cls, 30.0, seq))
     return out
 
 
@@ -307,7 +326,7 @@ class SequenceResult:
     name: str
     group: str
     flows: list[FlowField]
-    truths: list[tuple[TruthObject, ...]]
+    truths: list[tuple[TruthObject, ...] | None]
     flow_s: float
     perceive_s: float
     samples: list[Sample]
@@ -321,10 +340,12 @@ class Sample:
     index: int
     image: NDArray[np.uint8]
     tracks: Tracks
-    truths: tuple[TruthObject, ...]
+    truths: tuple[TruthObject, ...] | None
 
 
-def _kind(reported: Sequence[Box], truths: Sequence[TruthObject]) -> str | None:
+def _kind(reported: Sequence[Box], truths: Sequence[TruthObject] | None) -> str | None:
+    if truths is None:
+        return None
     if any(not any(_overlaps(r, t.bbox, MATCH_MARGIN_PX) for t in truths) for r in reported):
         return "false_alarm"
     if any(
@@ -345,7 +366,7 @@ def run_sequence(seq: EvalSequence, vision: VisionConfig, keep_samples: int = 0)
     flow_est = FlowEstimator(vision, seq.camera)
     perceiver = Perceiver(vision, seq.fps, seq.camera)
     flows: list[FlowField] = []
-    truths: list[tuple[TruthObject, ...]] = []
+    truths: list[tuple[TruthObject, ...] | None] = []
     samples: list[Sample] = []
     kept: dict[str, int] = defaultdict(int)
     last_kind: str | None = None
@@ -498,7 +519,7 @@ def write_plots(res: dict[str, Any], out_dir: Path, title: str) -> list[Path]:
         # box and a green centre; the truth thin and yellow; tentative tracks thin and red.
         shown = [t for t in smp.tracks.tracks if t.last_detection is not None]
         view = annotate(smp.image, shown, state=f"{name} #{smp.index} {smp.kind}")
-        for t in smp.truths:
+        for t in smp.truths or ():
             x, y, w, h = (round(v) for v in t.bbox)
             cv2.rectangle(view, (x, y), (x + w, y + h), (0, 255, 255), 1)
         path = out_dir / f"{title}_{smp.kind}_{counts[smp.kind]:02d}_{name}_{smp.index:04d}.png"

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 
 from service.config import Config
@@ -31,6 +33,37 @@ def test_an_uncounted_truth_is_neither_a_hit_nor_a_miss() -> None:
     tally = ev.Tally()
     ev.score_frame([(100.0, 100.0, 16.0, 16.0)], [_truth((100.0, 100.0, 3.0, 3.0), False)], tally)
     assert (tally.counted, tally.false_alarms) == (0, 0)
+
+
+def test_a_frame_without_a_label_is_not_scored() -> None:
+    """A frame past the end of a clip's labels: what is reported there is unknown, neither a
+    detection nor a false alarm, and the frame does not count towards false alarms a frame."""
+    tally = ev.Tally()
+    ev.score_frame([(300.0, 300.0, 16.0, 16.0)], None, tally)
+    assert (tally.frames, tally.false_alarms, tally.unlabelled) == (0, 0, 1)
+    assert tally.summary()["unlabelled_frames"] == 1
+
+
+def test_a_clip_longer_than_its_labels_leaves_the_rest_unlabelled(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Six decoded frames, label rows for four (one target present, one absent row): the
+    absent row is a frame without a target, the two frames past the rows have no label."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    clip = tmp_path / "V_BIRD_900.mp4"
+    writer = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
+    for k in range(6):
+        writer.write(np.full((48, 64, 3), 60 + 20 * k, np.uint8))
+    writer.release()
+    (tmp_path / "V_BIRD_900_boxes.csv").write_text(
+        "frame,present,x,y,w,h\n0,0,,,,\n1,1,11,11,8,8\n2,1,12,11,8,8\n3,0,,,,\n"
+    )
+    (seq,) = ev.real_sequences(tmp_path)
+    truths = [f.truths for f in seq.frames]
+    assert len(truths) == 6
+    assert truths[0] == () and truths[3] == ()
+    assert truths[1] is not None and truths[1][0].bbox == (10.0, 10.0, 8.0, 8.0)
+    assert truths[4] is None and truths[5] is None
 
 
 @pytest.fixture(scope="module")
