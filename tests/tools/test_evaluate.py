@@ -61,9 +61,12 @@ def test_a_clip_longer_than_its_labels_leaves_the_rest_unlabelled(
     (seq,) = ev.real_sequences(tmp_path)
     truths = [f.truths for f in seq.frames]
     assert len(truths) == 6
-    assert truths[0] == () and truths[3] == ()
-    assert truths[1] is not None and truths[1][0].bbox == (10.0, 10.0, 8.0, 8.0)
-    assert truths[4] is None and truths[5] is None
+    assert truths[0] == ()
+    assert truths[3] == ()
+    assert truths[1] is not None
+    assert truths[1][0].bbox == (10.0, 10.0, 8.0, 8.0)
+    assert truths[4] is None
+    assert truths[5] is None
 
 
 @pytest.fixture(scope="module")
