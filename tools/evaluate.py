@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import os
 import sys
 import time
@@ -192,9 +191,11 @@ def synthetic_sequences(n: int, n_frames: int, width: int, height: int) -> list[
 
 
 def _suite_camera(width: int, height: int, hfov_deg: float) -> CameraModel:
-    """The renderer's pinhole camera (square pixels, principal point at the centre)."""
-    f = 0.5 * width / math.tan(math.radians(hfov_deg) / 2.0)
-    return CameraModel(width, height, f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+    """The renderer's pinhole camera."""
+    from service.sim.scene import Intrinsics  # noqa: PLC0415 - lazily, as the suite's renderer
+
+    intr = Intrinsics.from_hfov(width, height, hfov_deg)
+    return CameraModel(width, height, intr.fx, intr.fy, intr.cx, intr.cy)
 
 
 def _box(values: Sequence[float]) -> Box:

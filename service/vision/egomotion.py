@@ -204,9 +204,9 @@ def _fit_rotation(  # noqa: PLR0917 - the blocks' arrays, as _Fit has them
     omega = np.zeros(3)
     w = w0 * inlier
     matrix = IDENTITY.copy()
+    pu, pv = np.zeros_like(fu), np.zeros_like(fv)  # what the identity predicts
     resid = np.hypot(fu, fv)
     for _ in range(cfg.iterations):
-        pu, pv = predict(matrix, gx, gy)
         ru, rv = fu - pu, fv - pv
         a = (ju * w[:, None]).T @ ju + (jv * w[:, None]).T @ jv
         if abs(np.linalg.det(a)) < 1e-12:
@@ -278,7 +278,7 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     the ``camera``'s intrinsics, where the agreeing blocks are too compact to fix a homography
     (a few clouds in one corner of the sky), a pure rotation of the camera (three parameters:
     a homography that stays right far from the blocks it was fitted to, where an affine map
-    bends away) is taken when at least as many blocks agree with it. The
+    bends away) is taken when at least as many blocks agree with it, about as closely. The
     result's matrix is in input-frame pixels; ``valid`` is False (and the matrix the identity)
     when too few blocks agree on one motion or they cover too small a part of the frame.
     """

@@ -98,18 +98,12 @@ class _EgoFilter:
     def __init__(self, cfg: EgoMotionConfig, camera: Camera | None = None) -> None:
         self._cfg = cfg
         self._camera = camera
-        self._pinhole: tuple[tuple[int, int], Pinhole | None] | None = None
         self._held: F64 | None = None
         self._since_valid = 0
 
     def reset(self) -> None:
         self._held = None
         self._since_valid = 0
-
-    def _intrinsics(self, frame_shape: tuple[int, int]) -> Pinhole | None:
-        if self._pinhole is None or self._pinhole[0] != frame_shape:
-            self._pinhole = (frame_shape, _pinhole(self._camera, frame_shape))
-        return self._pinhole[1]
 
     def fit(self, flow: FlowField) -> EgoMotion:
         h, w = flow.frame_shape
@@ -124,7 +118,7 @@ class _EgoFilter:
             self._cfg,
             norm_px=0.5 * float(np.hypot(h, w)),
             prior=prior,
-            camera=self._intrinsics((h, w)),
+            camera=_pinhole(self._camera, (h, w)),
         )
         if ego.valid:
             self._held, self._since_valid = ego.matrix, 0
