@@ -253,3 +253,38 @@ def test_a_motion_detection_takes_the_measure_of_the_one_spot_inside_it() -> Non
     assert _measured_by_spot(det, (spot, twin)) == det
     measured = replace(det, center_px=(105.0, 62.0), size_px=7.0, span_px=12.0)
     assert _measured_by_spot(measured, (spot,)) == measured
+
+
+def test_the_camera_lets_the_flow_step_fit_a_rotation() -> None:
+    """A fast pan over open sky with texture only in one corner: given the camera (its model
+    for twice the frame size, rescaled), the flow step fits the pan as a rotation, right over
+    the whole frame; without it, the fit bends away from the pan far from that corner."""
+    from service.decision.geometry import CameraModel  # noqa: PLC0415
+    from service.vision.egomotion import predict, rotation_matrix  # noqa: PLC0415
+
+    h, w, f = 480, 640, 450.0
+    sky = np.full((h, w), 150, np.uint8)
+    sky[h - 96 :, :112] = _texture(96, 112, seed=4)  # the only texture: a corner of cloud
+    truth = rotation_matrix(np.radians([0.2, -0.9, 0.3]), (f, f, (w - 1) / 2, (h - 1) / 2))
+    # The next frame: each pixel shows where the same distant point was before.
+    panned = cv2.warpPerspective(sky, truth, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    camera = CameraModel(2 * w, 2 * h, 2 * f, 2 * f, w - 0.5, h - 0.5)  # scales to (f, cx, cy)
+
+    def far_corner_error(camera: CameraModel | None) -> tuple[str, float]:
+        flow = FlowEstimator(VisionConfig(), camera)
+        flow.step(sky, 0, 0.0)
+        field = flow.step(panned, 1, 1 / 30)
+        assert isinstance(field, CompensatedFlow)
+        assert field.ego is not None
+        assert field.ego.valid
+        xs, ys = np.array([600.0]), np.array([40.0])  # far from the texture
+        fu, fv = predict(field.ego.matrix, xs, ys)
+        tu, tv = predict(truth, xs, ys)
+        return field.ego.model, float(np.hypot(fu - tu, fv - tv)[0])
+
+    model, error = far_corner_error(camera)
+    assert model == "rotation"
+    assert error < 0.5
+    plain_model, plain_error = far_corner_error(None)
+    assert plain_model != "rotation"
+    assert plain_error > 2.0
