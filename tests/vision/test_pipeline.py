@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from service.config import VisionConfig
+from service.decision.geometry import CameraModel
 from service.errors import FrameError
 from service.messages import FlowField
+from service.vision.egomotion import predict, rotation_matrix
 from service.vision.pipeline import CompensatedFlow, FlowEstimator, Perceiver, Pipeline
 
 REAL_CLIP = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "svanstrom_visible"
@@ -259,9 +261,6 @@ def test_the_camera_lets_the_flow_step_fit_a_rotation() -> None:
     """A fast pan over open sky with texture only in one corner: given the camera (its model
     for twice the frame size, rescaled), the flow step fits the pan as a rotation, right over
     the whole frame; without it, the fit bends away from the pan far from that corner."""
-    from service.decision.geometry import CameraModel  # noqa: PLC0415
-    from service.vision.egomotion import predict, rotation_matrix  # noqa: PLC0415
-
     h, w, f = 480, 640, 450.0
     sky = np.full((h, w), 150, np.uint8)
     sky[h - 96 :, :112] = _texture(96, 112, seed=4)  # the only texture: a corner of cloud
