@@ -344,8 +344,9 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
         rot, resid_px = _fit_rotation(
             gx[idx], gy[idx], fu[idx], fv[idx], w0, inlier, camera, cfg
         )  # fmt: skip
-        both = inlier & (resid_px <= cfg.inlier_px)
-        agrees = int((resid_px <= cfg.inlier_px).sum()) >= n_in and both.any()
+        agree_rot = resid_px <= cfg.inlier_px
+        both = inlier & agree_rot
+        agrees = int(agree_rot.sum()) >= n_in and both.any()
         # As many blocks agree and the fit is about as close where both agree: with half the
         # parameters, the rotation is the better bet away from the blocks (a zoom it cannot
         # explain, over a patch of ground, shows in the residual well before the count).
