@@ -77,6 +77,9 @@ class EgoMotionConfig(_Section):
     # With the camera's intrinsics: a pure rotation competes where the agreeing blocks are too
     # compact for a homography (it extrapolates right where an affine map bends away).
     rotation: bool = True
+    # Blocks too weak to trust whose texture is an edge (a corrugated wall, a roof line) join
+    # the fit with the one component their flow fixes, across the edge.
+    edges: bool = True
 
 
 class DetectConfig(_Section):

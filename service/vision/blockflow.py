@@ -72,6 +72,9 @@ class BlockFlow:
     # grey levels per pixel): the directions its texture fixes the flow in (an edge only across
     # itself); None where not computed
     tensor: F32 | None = None
+    # (rows, cols, 2): each block's own vector before the fill from its neighbours (a weak
+    # block's measure across its edge is its own; the fill has the neighbours'); None: as u, v
+    raw: F32 | None = None
 
     @property
     def vectors(self) -> F32:
@@ -235,11 +238,78 @@ class _Tensor:
         return _lambda_min(self.sxx, self.sxy, self.syy)
 
 
+_EDGE_ANISOTROPY = 0.25  # lambda_min / lambda_max below which a block's texture is an edge
+_EDGE_MIN_WEIGHT = 0.5  # texture weight on lambda_max an edge needs to join the ego-motion fit
+
+
 def _lambda_min(sxx: F32, sxy: F32, syy: F32) -> F32:
     """The smaller eigenvalue of [[sxx, sxy], [sxy, syy]], elementwise."""
     half_tr = 0.5 * (sxx + syy)
     disc = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy**2, 0.0))
     return _f32(np.maximum(half_tr - disc, 0.0))
+
+
+def principal_axes(sxx: F32, sxy: F32, syy: F32) -> tuple[F32, F32, F32, F32]:
+    """(lambda_max, lambda_min, ex, ey) of [[sxx, sxy], [sxy, syy]], elementwise: (ex, ey) is
+    the unit eigenvector of lambda_max (across an edge), (1, 0) where the tensor is isotropic."""
+    half_tr = 0.5 * (sxx + syy)
+    disc = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
+    lam_max = half_tr + disc
+    lam_min = np.maximum(half_tr - disc, 0.0)
+    ex, ey = sxy, lam_max - sxx
+    norm = np.hypot(ex, ey)
+    flat = norm < 1e-9
+    ex = np.where(flat, 1.0, ex / np.where(flat, 1.0, norm))
+    ey = np.where(flat, 0.0, ey / np.where(flat, 1.0, norm))
+    return _f32(lam_max), _f32(lam_min), _f32(ex), _f32(ey)
+
+
+@dataclass(frozen=True, slots=True)
+class EdgeNormals:
+    """Blocks whose texture is an edge: their flow is known only across it (the aperture
+    problem), as the flow of a weak block, yet that part is measured (a corrugated wall, a
+    roof line). Flat grid indices, the unit normal, the flow along it and a weight."""
+
+    flat: NDArray[np.intp]
+    ex: F32
+    ey: F32
+    normal: F32  # the block's own flow along (ex, ey), working px
+    weight: F32  # [0, 1]: the edge's strength
+
+
+def edge_normals(flow: BlockFlow, cfg: FlowConfig, below: float) -> EdgeNormals:
+    """The inner blocks (not the outermost ring) weighing less than ``below`` whose texture is
+    one-directional (lambda_min under ``_EDGE_ANISOTROPY`` of lambda_max) and strong (their
+    texture weight on lambda_max at least ``_EDGE_MIN_WEIGHT``), with their own vector's
+    component across the edge."""
+    empty = np.zeros(0, np.float32)
+    if flow.tensor is None:
+        return EdgeNormals(np.zeros(0, np.intp), empty, empty, empty, empty)
+    t = flow.tensor
+    lam_max, lam_min, ex, ey = principal_axes(t[..., 0], t[..., 1], t[..., 2])
+    vec = flow.raw if flow.raw is not None else flow.vectors
+    u, v = vec[..., 0], vec[..., 1]
+    n = flow.block_px
+    weight = (
+        _texture_weight(lam_max, cfg)
+        * _real_fraction(flow.shape, n)
+        * _inside_weight(_match_inside(flow.shape, n, u, v))
+    )
+    edge = (
+        (flow.weight < below)
+        & (lam_min < _EDGE_ANISOTROPY * lam_max)
+        & (weight >= _EDGE_MIN_WEIGHT)
+        & np.isfinite(u)
+        & np.isfinite(v)
+    )
+    # The outermost blocks: content entering the view, and the pyramid's replicated border,
+    # make edges there that did not move with the scene.
+    edge[0, :] = edge[-1, :] = False
+    edge[:, 0] = edge[:, -1] = False
+    flat = np.flatnonzero(edge)
+    e = edge.ravel()
+    normal = (ex * u + ey * v).ravel()[e]
+    return EdgeNormals(flat, ex.ravel()[e], ey.ravel()[e], _f32(normal), _f32(weight.ravel()[e]))
 
 
 def _texture_weight(lam: F32, cfg: FlowConfig) -> F32:
@@ -417,6 +487,7 @@ def _weigh(
         block_px=n,
         shape=shape,
         tensor=np.stack([tensor.sxx, tensor.sxy, tensor.syy], axis=-1),
+        raw=np.asarray(sub, np.float32) if cfg.fill_below > 0 else None,
     )
 
 

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from service.config import DetectConfig
 from service.messages import Detection, EgoMotion, FlowField
+from service.vision.blockflow import principal_axes
 from service.vision.egomotion import predict
 from service.vision.numeric import median
 
@@ -171,17 +172,7 @@ def _aperture_speed(res: Residual, tensor: F32, floor: float) -> F32:
     sqrt(lambda_min / lambda_max) of its structure tensor (but not below sqrt(floor)): a
     Mahalanobis distance in units of the across-edge uncertainty. Isotropic texture keeps the
     plain speed."""
-    sxx, sxy, syy = tensor[..., 0], tensor[..., 1], tensor[..., 2]
-    half_tr = 0.5 * (sxx + syy)
-    disc = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
-    lam_max = half_tr + disc
-    lam_min = np.maximum(half_tr - disc, 0.0)
-    # Eigenvector of lam_max (the strong, across-edge direction); any unit vector if isotropic.
-    ex, ey = sxy, lam_max - sxx
-    norm = np.hypot(ex, ey)
-    flat = norm < 1e-9
-    ex = np.where(flat, 1.0, ex / np.where(flat, 1.0, norm))
-    ey = np.where(flat, 0.0, ey / np.where(flat, 1.0, norm))
+    lam_max, lam_min, ex, ey = principal_axes(tensor[..., 0], tensor[..., 1], tensor[..., 2])
     across = res.u * ex + res.v * ey
     along = res.v * ex - res.u * ey
     ratio = np.maximum(lam_min / np.maximum(lam_max, 1e-9), floor)

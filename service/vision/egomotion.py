@@ -7,12 +7,14 @@ one heavily textured object cannot outvote a faint background; and at most an ev
 them in each cell of a 4 x 4 grid over the frame, so that a compact group, a large target the
 camera follows, cannot outvote a background spread over it), then refines by iteratively
 reweighted least squares with a Huber weight on each block's residual, a cut-off for outliers
-(the objects we look for, parallax, mismatches) and the block's own weight. A pure rotation, a
-zoom about the focus of expansion, a pan and the flow of a planar ground under forward flight
-are all exactly a homography; where the agreeing blocks cover too little of the frame to fix a
-homography (a strip of ground under open sky) the fit falls back to an affine map, a similarity
-or a translation rather than extrapolate a perspective it cannot see. On feature-poor frames the
-fit says so (``valid`` False) instead of inventing motion.
+(the objects we look for, parallax, mismatches) and the block's own weight; blocks whose
+texture is an edge (too weak to trust in two directions) add what their flow fixes, the part
+across the edge. A pure rotation, a zoom about the focus of expansion, a pan and the flow of a
+planar ground under forward flight are all exactly a homography; where the agreeing blocks
+cover too little of the frame to fix a homography (a strip of ground under open sky) the fit
+falls back to an affine map, a similarity or a translation rather than extrapolate a
+perspective it cannot see. On feature-poor frames the fit says so (``valid`` False) instead of
+inventing motion.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from numpy.typing import NDArray
 from service.config import EgoMotionConfig
 from service.messages import EgoMotion
 from service.vision import kernels
+from service.vision.blockflow import EdgeNormals
 from service.vision.numeric import inverse, median
 
 F32 = NDArray[np.float32]
@@ -125,6 +128,22 @@ def _residuals(hs: F64, nx: F64, ny: F64, npx: F64, npy: F64) -> F64:
     return kernels.model_residuals(c(hs), c(nx), c(ny), c(npx), c(npy))
 
 
+def _edge_rows(
+    edges: EdgeNormals | None, gx: F64, gy: F64, centre: tuple[float, float], norm_px: float
+) -> F64:
+    """(m, 6) rows x, y, ex, ey, e . x_prev, weight of the edges in normalised coordinates
+    (at most ``_MAX_FIT_BLOCKS``, evenly thinned)."""
+    if edges is None or edges.flat.size == 0:
+        return np.zeros((0, 6), np.float64)
+    keep = slice(None, None, -(-edges.flat.size // _MAX_FIT_BLOCKS))
+    flat = edges.flat[keep]
+    x, y = (gx[flat] - centre[0]) / norm_px, (gy[flat] - centre[1]) / norm_px
+    ex, ey = edges.ex[keep].astype(np.float64), edges.ey[keep].astype(np.float64)
+    pn = ex * x + ey * y - edges.normal[keep].astype(np.float64) / norm_px
+    rows = np.stack([x, y, ex, ey, pn, edges.weight[keep].astype(np.float64)], axis=1)
+    return np.ascontiguousarray(rows)
+
+
 def _spread(nx: F64, ny: F64, w: F64) -> float:
     """Std of the positions along their narrower principal axis (weighted)."""
     total = float(w.sum())
@@ -155,20 +174,26 @@ class _Fit:
         *,
         cfg: EgoMotionConfig,
         norm_px: float,
+        edges: F64,
     ) -> None:
         self.nx, self.ny, self.npx, self.npy, self.w0 = nx, ny, npx, npy, w0
+        self.edges = edges
         self.cfg = cfg
         self.huber = cfg.huber_px / norm_px
         self.cut = 2.0 * cfg.inlier_px / norm_px
+        self.inlier_n = cfg.inlier_px / norm_px
 
     def refine(self, start: F64, inlier: NDArray[np.bool_]) -> tuple[F64, F64, str]:
         """(matrix, residual of every block, model) from ``start`` fitted to ``inlier``."""
         nx, ny, npx, npy = self.nx, self.ny, self.npx, self.npy
         n_in = int(inlier.sum())
         model = _model_for(_spread(nx[inlier], ny[inlier], np.ones(n_in)), n_in, self.cfg.model)
-        h_norm, resid = kernels.fit_model(
-            nx, ny, npx, npy, self.w0, inlier, np.ascontiguousarray(start, np.float64),
+        start = np.ascontiguousarray(start, np.float64)
+        edge_in = np.abs(kernels.edge_residuals(start, self.edges)) <= self.inlier_n
+        h_norm, resid, _ = kernels.fit_model(
+            nx, ny, npx, npy, self.w0, inlier, start,
             _PARAMS[model], self.cfg.iterations, self.huber, self.cut, _CONVERGED,
+            self.edges, edge_in,
         )  # fmt: skip
         return h_norm, resid, model
 
@@ -269,6 +294,7 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     norm_px: float,
     prior: F64 | None = None,
     camera: Pinhole | None = None,
+    edges: EdgeNormals | None = None,
 ) -> EgoMotion:
     """Fit the configured model to per-block flow (input-frame px) at block centres ``xs, ys``.
 
@@ -281,6 +307,13 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     bends away) is taken when at least as many blocks agree with it, about as closely. The
     result's matrix is in input-frame pixels; ``valid`` is False (and the matrix the identity)
     when too few blocks agree on one motion or they cover too small a part of the frame.
+
+    ``edges`` (their normal flow in input-frame px): blocks too weak to trust whose texture is
+    an edge join the fit (with ``cfg.edges``) by their flow across the edge, those that agree
+    with the start and then as the IRLS weighs them, and their weight counts in the fraction
+    that agrees. A camera that follows a helicopter past a corrugated wall under blank sky has
+    few trusted blocks but the helicopter's and a few at the wall's corners; the wall's
+    stripes say how the camera moves across them.
     """
     gx = np.tile(xs.astype(np.float64), len(ys))  # the block centres, row by row
     gy = np.repeat(ys.astype(np.float64), len(xs))
@@ -302,6 +335,7 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     w0 = fw[idx]
     inlier_n = cfg.inlier_px / norm_px
     prior_n = t @ prior @ t_inv if prior is not None else None
+    erows = _edge_rows(edges if cfg.edges else None, gx, gy, (cx, cy), norm_px)
 
     # Start: the hypothesis most blocks agree with (count, not weight; see the docstring),
     # spread over the frame.
@@ -313,7 +347,7 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     if inlier.sum() < _MIN_BLOCKS:
         return EgoMotion(cfg.model, IDENTITY.copy(), False, 0.0, 0.0)
 
-    fit = _Fit(nx, ny, npx, npy, w0, cfg=cfg, norm_px=norm_px)
+    fit = _Fit(nx, ny, npx, npy, w0, cfg=cfg, norm_px=norm_px, edges=erows)
     h_norm, resid, model = fit.refine(hyps[best], inlier)
     # A richer model may now be determined (the start was an affine through three blocks).
     if (resid <= inlier_n).sum() > 1.1 * inlier.sum():
@@ -361,6 +395,11 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
             n_in = int(inlier.sum())
     in_w = float((w0 * inlier).sum())
     fraction = in_w / max(float(w0.sum()), 1e-12)
+    if erows.shape[0]:
+        h_final = t @ matrix @ t_inv
+        e_in = np.abs(kernels.edge_residuals(h_final / h_final[2, 2], erows)) <= inlier_n
+        we = erows[:, 5]
+        fraction = (in_w + float((we * e_in).sum())) / max(float(w0.sum() + we.sum()), 1e-12)
     wts = w0 * inlier + 1e-12  # np.average's arithmetic, without its checks
     rms = float(np.sqrt((resid**2 * wts).sum() / wts.sum())) * norm_px
     # Subsampling thins the blocks evenly: scale the kept weight back to the whole field.

@@ -526,6 +526,36 @@ def _matrix(params: int, q: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 @numba.njit(cache=True, nogil=True)
+def edge_residuals(h: NDArray[np.float64], edges: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Each edge's residual across itself under the model ``h``: e . h(x) - e . x_prev, for
+    ``edges`` (m, 6) rows of x, y, ex, ey, e . x_prev and weight (see ``fit_model``)."""
+    m = edges.shape[0]
+    out = np.empty(m, np.float64)
+    for j in range(m):
+        x, y, ex, ey, pn = edges[j, 0], edges[j, 1], edges[j, 2], edges[j, 3], edges[j, 4]
+        den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+        if not abs(den) > 1e-9:
+            den = 1e-9
+        hx = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den
+        hy = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
+        out[j] = ex * hx + ey * hy - pn
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _robust_weights(
+    w: NDArray[np.float64], w0: NDArray[np.float64], resid: NDArray[np.float64],
+    huber: float, cut: float,
+) -> None:  # fmt: skip
+    """``w`` = ``w0`` times a Huber weight on |``resid``| (1 up to ``huber``, then
+    ``huber`` / r), nothing beyond ``cut``."""
+    for i in range(w.size):
+        r = abs(resid[i])
+        wh = 1.0 if r <= huber else huber / max(r, 1e-12)
+        w[i] = w0[i] * wh if r <= cut else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
 def fit_model(
     nx: NDArray[np.float64],
     ny: NDArray[np.float64],
@@ -539,20 +569,34 @@ def fit_model(
     huber: float,
     cut: float,
     converged: float,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    edges: NDArray[np.float64],
+    edge_inlier: NDArray[np.bool_],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Iteratively reweighted least squares of the model with ``params`` parameters mapping the
     points (``nx``, ``ny``) to (``npx``, ``npy``), from ``start`` (3 x 3): (matrix, residual of
-    every point). The first solve weighs the ``inlier`` points by ``w0``; each later one by
-    ``w0`` times a Huber weight on the last residual (1 up to ``huber``, then ``huber`` / r),
-    nothing beyond ``cut``. Up to ``iterations`` solves; it stops early once a solve moves no
-    residual by ``converged`` or more, or when the system is degenerate (the last matrix
-    stands)."""
+    every point, residual of every edge). The first solve weighs the ``inlier`` points by
+    ``w0``; each later one by ``w0`` times a Huber weight on the last residual (1 up to
+    ``huber``, then ``huber`` / r), nothing beyond ``cut``. Up to ``iterations`` solves; it
+    stops early once a solve moves no residual by ``converged`` or more, or when the system is
+    degenerate (the last matrix stands).
+
+    ``edges`` (m, 6: x, y, ex, ey, pn, weight) are points known only across an edge: where
+    each was along the unit normal (``ex``, ``ey``), ``pn`` = e . x_prev. Each gives one
+    equation, the projection on its normal of the two a point gives (the along-edge part of
+    where it was taken from the current model), weighed like the points; the ``edge_inlier``
+    ones take part."""
     n = nx.size
+    m = edges.shape[0]
     w = np.empty(n, np.float64)
     for i in range(n):
         w[i] = w0[i] if inlier[i] else 0.0
+    we0 = edges[:, 5].copy()
+    we = np.empty(m, np.float64)
+    for j in range(m):
+        we[j] = we0[j] if edge_inlier[j] else 0.0
     h = start.copy()
     resid = model_residuals(h.reshape(1, 3, 3), nx, ny, npx, npy)[0]
+    eres = edge_residuals(h, edges)
     ata = np.empty((params, params), np.float64)
     atb = np.empty(params, np.float64)
     rx = np.empty(params, np.float64)
@@ -570,24 +614,44 @@ def fit_model(
                 atb[r] += wx * bx + wy * by
                 for c in range(r, params):  # the upper triangle; mirrored below
                     ata[r, c] += wx * rx[c] + wy * ry[c]
+        for j in range(m):
+            wj = we[j]
+            if wj == 0.0:
+                continue
+            x, y, ex, ey = edges[j, 0], edges[j, 1], edges[j, 2], edges[j, 3]
+            # Where it was: across the edge as measured, along it as the model says.
+            den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+            if not abs(den) > 1e-9:
+                den = 1e-9
+            hx = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den
+            hy = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
+            off = edges[j, 4] - (ex * hx + ey * hy)
+            bx, by = _rows(params, x, y, hx + ex * off, hy + ey * off, rx, ry)
+            b = ex * bx + ey * by
+            for r in range(params):
+                a_r = ex * rx[r] + ey * ry[r]
+                atb[r] += wj * a_r * b
+                for c in range(r, params):
+                    ata[r, c] += wj * a_r * (ex * rx[c] + ey * ry[c])
         for r in range(1, params):
             for c in range(r):
                 ata[r, c] = ata[c, r]
         if not _solve_in_place(ata, atb):
             break
         h = _matrix(params, atb)
-        last = resid
+        last, elast = resid, eres
         resid = model_residuals(h.reshape(1, 3, 3), nx, ny, npx, npy)[0]
+        eres = edge_residuals(h, edges)
         moved = 0.0
         for i in range(n):
             moved = max(moved, abs(resid[i] - last[i]))
+        for j in range(m):
+            moved = max(moved, abs(eres[j] - elast[j]))
         if moved < converged:
             break
-        for i in range(n):
-            r = resid[i]
-            wh = 1.0 if r <= huber else huber / max(r, 1e-12)
-            w[i] = w0[i] * wh if r <= cut else 0.0
-    return h, resid
+        _robust_weights(w, w0, resid, huber, cut)
+        _robust_weights(we, we0, eres, huber, cut)
+    return h, resid, eres
 
 
 def warm_up() -> None:
@@ -602,8 +666,12 @@ def warm_up() -> None:
     diamond_blocks(image, image, vec, none, n, 1, 2)
     refine_blocks(image, image, vec, none, image, image, means, n, 1, 0.05, 1.5, 0.5)
     pts = np.zeros(9, np.float64)
+    edges = np.zeros((3, 6), np.float64)
     for params in (2, 4, 6, 8):
-        fit_model(pts, pts, pts, pts, pts, pts > 0, np.eye(3), params, 1, 1.0, 2.0, 1e-5)
+        fit_model(
+            pts, pts, pts, pts, pts, pts > 0, np.eye(3), params, 1, 1.0, 2.0, 1e-5,
+            edges, edges[:, 0] > 0,
+        )  # fmt: skip
     model_residuals(np.eye(3).reshape(1, 3, 3), pts, pts, pts, pts)
     spots = np.zeros((9, 9), np.uint8)
     grow_spot(spots, spots, spots, 4, 4, 1.0, 3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)

@@ -26,7 +26,14 @@ from service.config import EgoMotionConfig, VisionConfig
 from service.errors import FrameError
 from service.messages import Detection, Detections, EgoMotion, FlowField, Tracks
 from service.vision.appearance import Candidate, WatchState, find_candidates, watch
-from service.vision.blockflow import BlockFlow, block_centers, block_flow, rescan
+from service.vision.blockflow import (
+    BlockFlow,
+    EdgeNormals,
+    block_centers,
+    block_flow,
+    edge_normals,
+    rescan,
+)
 from service.vision.detect import (
     Change,
     DetectorState,
@@ -105,7 +112,7 @@ class _EgoFilter:
         self._held = None
         self._since_valid = 0
 
-    def fit(self, flow: FlowField) -> EgoMotion:
+    def fit(self, flow: FlowField, edges: EdgeNormals | None = None) -> EgoMotion:
         h, w = flow.frame_shape
         hold = self._cfg.hold_frames
         prior = self._held if self._since_valid <= hold else None
@@ -119,6 +126,7 @@ class _EgoFilter:
             norm_px=0.5 * float(np.hypot(h, w)),
             prior=prior,
             camera=_pinhole(self._camera, (h, w)),
+            edges=edges,
         )
         if ego.valid:
             self._held, self._since_valid = ego.matrix, 0
@@ -174,7 +182,8 @@ class FlowEstimator:
         prior = self._last.vectors if self._last is not None else None
         bf = block_flow(self._prev, pre.image, fc, prior=prior, predicted=self._predicted)
         field = _to_field(bf, frame_id, t_capture, (h, w), pre.scale)
-        ego = self._ego.fit(field)
+        edges = edge_normals(bf, fc, self._cfg.egomotion.min_weight)
+        ego = self._ego.fit(field, replace(edges, normal=edges.normal * np.float32(pre.scale)))
         change = _compensated_difference(self._prev, pre.image, ego.matrix, pre.scale)
         blocks = change_per_block(change, bf.u.shape, bf.block_px)
         predicted = _working_prediction(bf, ego.matrix, pre.scale)

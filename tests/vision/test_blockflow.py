@@ -10,7 +10,14 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from service.config import FlowConfig
-from service.vision.blockflow import BlockFlow, block_centers, block_flow, grid_shape, rescan
+from service.vision.blockflow import (
+    BlockFlow,
+    block_centers,
+    block_flow,
+    edge_normals,
+    grid_shape,
+    rescan,
+)
 
 F32 = NDArray[np.float32]
 CFG = FlowConfig()
@@ -88,6 +95,52 @@ def test_edge_only_image_weighs_little() -> None:
     stripes = np.tile(128.0 + 40.0 * np.sin(xs / 3.0), (96 + 2 * PAD, 1)).astype(np.float32)
     prev, cur = _pair(stripes, 1.0, 2.0, 96, 128)
     assert float(block_flow(prev, cur, CFG).weight.max()) < 0.1
+
+
+def test_stripes_give_their_flow_across_themselves_as_edges() -> None:
+    """The stripes' blocks weigh too little to trust, yet they are edges with a normal along x
+    and their own flow across it, the 1.0 px of the 1.0, 2.0 px motion, to 0.1 px."""
+    xs = np.arange(128 + 2 * PAD, dtype=np.float32)
+    stripes = np.tile(128.0 + 40.0 * np.sin(xs / 3.0), (96 + 2 * PAD, 1)).astype(np.float32)
+    prev, cur = _pair(stripes, 1.0, 2.0, 96, 128)
+    bf = block_flow(prev, cur, CFG)
+    edges = edge_normals(bf, CFG, below=0.1)
+    rows, cols = bf.u.shape
+    r, c = np.divmod(edges.flat, cols)
+    inner = (r > 0) & (r < rows - 1) & (c > 0) & (c < cols - 1)
+    assert inner.sum() == (rows - 2) * (cols - 2)  # every inner block is an edge
+    np.testing.assert_allclose(np.abs(edges.ex[inner]), 1.0, atol=1e-3)
+    np.testing.assert_allclose(edges.normal[inner] * edges.ex[inner], 1.0, atol=0.1)
+    assert (edges.weight >= 0.5).all()
+    # A textured block is no edge, and one trusted is none either.
+    scene = _texture(96, 128, seed=5)
+    prev, cur = _pair(scene, 1.0, 2.0, 96, 128)
+    textured = block_flow(prev, cur, CFG)
+    assert edge_normals(textured, CFG, below=0.1).flat.size == 0
+    assert edge_normals(bf, CFG, below=0.0).flat.size == 0
+
+
+def test_an_edge_keeps_its_own_flow_beside_trusted_texture() -> None:
+    """Stripes moving 1 px across themselves beside a texture moving 3 px: the fill gives the
+    weak stripe blocks next to the texture its vector, but as an edge each keeps its own flow
+    across the stripes."""
+    height, width = 96, 128
+    xs = np.arange(width + 2 * PAD, dtype=np.float32)
+    stripes = np.tile(128.0 + 40.0 * np.sin(xs / 3.0), (height + 2 * PAD, 1)).astype(np.float32)
+    tex_prev, tex_cur = _pair(_texture(height, width, seed=6), 3.0, 0.0, height, width)
+    str_prev, str_cur = _pair(stripes, 1.0, 0.0, height, width)
+    half = width // 2
+    prev = np.concatenate([tex_prev[:, :half], str_prev[:, half:]], axis=1)
+    cur = np.concatenate([tex_cur[:, :half], str_cur[:, half:]], axis=1)
+    bf = block_flow(prev, cur, CFG)
+    rows, cols = bf.u.shape
+    first = half // CFG.block_px + 1  # the first column of stripe blocks clear of the seam
+    assert np.abs(bf.u[1:-1, first] - 1.0).max() > 0.5  # filled from the texture
+    edges = edge_normals(bf, CFG, below=0.1)
+    r, c = np.divmod(edges.flat, cols)
+    column = (c == first) & (r > 0) & (r < rows - 1)
+    assert column.sum() >= rows - 4  # nearly all of them are edges
+    np.testing.assert_allclose(edges.normal[column] * edges.ex[column], 1.0, atol=0.1)
 
 
 def test_entered_content_weighs_nothing() -> None:

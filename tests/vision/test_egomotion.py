@@ -8,6 +8,7 @@ from numpy.typing import NDArray
 
 from service.config import EgoMotionConfig
 from service.messages import EgoMotion
+from service.vision.blockflow import EdgeNormals
 from service.vision.egomotion import Pinhole, fit_egomotion, predict, rotation_matrix
 
 W, H, BLOCK = 640, 480, 16
@@ -224,3 +225,64 @@ def test_a_large_followed_target_cannot_outvote_a_sparse_background() -> None:
     pu, pv = predict(ego.matrix, xs[4:5], ys[4:5])
     assert pu[0] == pytest.approx(-6.0, abs=0.2)  # so the target moves 6 px/frame against it
     assert pv[0] == pytest.approx(0.0, abs=0.2)
+
+
+def _wall_edges(truth: F64) -> EdgeNormals:
+    """A corrugated wall over the lower half of the frame (vertical stripes: known across, in
+    x) under a roof line (known in y), each edge block's normal flow exactly ``truth``'s."""
+    rows, cols = H // BLOCK, W // BLOCK
+    xs, ys = _grid()
+    gx, gy = np.meshgrid(xs, ys)
+    tu, tv = predict(truth, gx, gy)
+    wall = np.flatnonzero((np.arange(rows) >= 15)[:, None] & np.ones((1, cols), bool))
+    roof = 14 * cols + np.arange(cols)
+    flat = np.concatenate([wall, roof])
+    ex = np.concatenate([np.ones(wall.size), np.zeros(roof.size)]).astype(np.float32)
+    ey = 1.0 - ex
+    normal = (ex * tu.ravel()[flat] + ey * tv.ravel()[flat]).astype(np.float32)
+    return EdgeNormals(flat, ex, ey, normal, np.full(flat.size, 0.8, np.float32))
+
+
+@pytest.mark.parametrize("use_edges", [True, False])
+def test_edges_fix_what_a_corner_of_trusted_blocks_cannot(use_edges: bool) -> None:
+    """The camera rolls by 1 degree; the only trusted blocks are 25 in the top left corner (0.2 px
+    of noise), the rest is blank sky over a corrugated wall. The corner alone fixes a similarity
+    that is 0.8 px off at the far corner; the wall's stripes and roof line, known only across
+    themselves, make it exact to a few hundredths. With ``edges`` off they are ignored."""
+    truth = _rotation(1.0)
+    u, v = _field(truth, noise_px=0.2, seed=3)
+    weight = np.zeros(u.shape, np.float32)
+    weight[1:6, 1:6] = 0.8
+    xs, ys = _grid()
+    norm = 0.5 * float(np.hypot(W, H))
+    plain = fit_egomotion(u, v, weight, xs, ys, EgoMotionConfig(), norm_px=norm)
+    ego = fit_egomotion(
+        u, v, weight, xs, ys, EgoMotionConfig(edges=use_edges), norm_px=norm,
+        edges=_wall_edges(truth),
+    )  # fmt: skip
+    assert plain.valid
+    assert ego.valid
+    assert plain.model == ego.model == "similarity"
+    assert _flow_error(plain.matrix, truth) > 0.5
+    if use_edges:
+        assert _flow_error(ego.matrix, truth) < 0.1
+    else:
+        np.testing.assert_array_equal(ego.matrix, plain.matrix)
+
+
+def test_edges_that_disagree_count_against_the_fit() -> None:
+    """The same corner, but the wall moves 3 px a frame against the corner's motion: its edges
+    do not join the fit, and their weight (most of the trusted and edge weight) makes the share
+    that agrees too small: the fit is not valid rather than the corner's motion for the frame."""
+    truth = _rotation(1.0)
+    u, v = _field(truth, noise_px=0.2, seed=3)
+    weight = np.zeros(u.shape, np.float32)
+    weight[1:6, 1:6] = 0.8
+    other = truth.copy()
+    other[0, 2] += 3.0
+    xs, ys = _grid()
+    ego = fit_egomotion(
+        u, v, weight, xs, ys, EgoMotionConfig(), norm_px=0.5 * float(np.hypot(W, H)),
+        edges=_wall_edges(other),
+    )  # fmt: skip
+    assert not ego.valid

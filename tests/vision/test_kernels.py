@@ -271,6 +271,7 @@ def _mapped(
 
 
 _HOMOGRAPHY = np.array([[1.02, 0.03, 0.05], [-0.02, 0.99, -0.04], [0.04, -0.03, 1.0]])
+_NO_EDGES = (np.zeros((0, 6), np.float64), np.zeros(0, np.bool_))
 
 
 def _points(n: int, seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -309,7 +310,9 @@ def test_fit_model_recovers_each_model_exactly(params: int) -> None:
     x, y = _points(60, seed=2)
     px, py = _mapped(truth, x, y)
     w0 = np.ones(60)
-    h, resid = kernels.fit_model(x, y, px, py, w0, w0 > 0, np.eye(3), params, 10, 0.01, 0.1, 1e-12)
+    h, resid, _ = kernels.fit_model(
+        x, y, px, py, w0, w0 > 0, np.eye(3), params, 10, 0.01, 0.1, 1e-12, *_NO_EDGES
+    )
     np.testing.assert_allclose(h, truth, atol=1e-9)
     np.testing.assert_allclose(resid, 0.0, atol=1e-9)
 
@@ -323,7 +326,9 @@ def test_fit_model_agrees_with_numpy_weighted_least_squares() -> None:
     px, py = px + rng.normal(0.0, 0.01, 80), py + rng.normal(0.0, 0.01, 80)
     w0 = rng.uniform(0.2, 1.0, 80)
     inlier = rng.random(80) > 0.2
-    h, _ = kernels.fit_model(x, y, px, py, w0, inlier, np.eye(3), 8, 1, 1.0, 2.0, 0.0)
+    h, _, _ = kernels.fit_model(
+        x, y, px, py, w0, inlier, np.eye(3), 8, 1, 1.0, 2.0, 0.0, *_NO_EDGES
+    )
     zero, one = np.zeros(80), np.ones(80)
     a = np.concatenate([
         np.stack([x, y, one, zero, zero, zero, -x * px, -y * px], axis=1),
@@ -343,7 +348,9 @@ def test_fit_model_gives_outliers_no_pull() -> None:
     px[:20] += 0.3
     w0 = np.ones(80)
     fits = [
-        kernels.fit_model(x, y, px, py, w0, w0 > 0, np.eye(3), 8, k, 0.02, 0.15, 1e-12)
+        kernels.fit_model(x, y, px, py, w0, w0 > 0, np.eye(3), 8, k, 0.02, 0.15, 1e-12, *_NO_EDGES)[
+            :2
+        ]
         for k in (1, 20)
     ]
     assert np.abs(fits[0][0] - _HOMOGRAPHY).max() > 0.05
@@ -359,6 +366,74 @@ def test_fit_model_keeps_its_start_when_nothing_determines_it() -> None:
     start = np.eye(3)
     start[0, 2] = 0.2
     w0 = np.ones(10)
-    h, resid = kernels.fit_model(x, y, x, y, w0, w0 < 0, start, 8, 4, 1.0, 2.0, 1e-9)
+    h, resid, _ = kernels.fit_model(x, y, x, y, w0, w0 < 0, start, 8, 4, 1.0, 2.0, 1e-9, *_NO_EDGES)
     np.testing.assert_array_equal(h, start)
     np.testing.assert_allclose(resid, 0.2)
+
+
+def _edges(h: NDArray[np.float64], n: int, seed: int) -> NDArray[np.float64]:
+    """``n`` edges at random points with random normals, where ``h`` says each point was across
+    its edge: rows x, y, ex, ey, e . x_prev, weight 1."""
+    x, y = _points(n, seed=seed)
+    angle = np.random.default_rng(seed + 100).uniform(0.0, np.pi, n)
+    ex, ey = np.cos(angle), np.sin(angle)
+    px, py = _mapped(h, x, y)
+    return np.stack([x, y, ex, ey, ex * px + ey * py, np.ones(n)], axis=1)
+
+
+def test_fit_model_recovers_a_homography_that_edges_determine() -> None:
+    """Three points (six equations: too few for eight parameters) and 40 edges, each known only
+    across itself: together they fix the homography, recovered to rounding with every residual
+    zero."""
+    x, y = _points(3, seed=7)
+    px, py = _mapped(_HOMOGRAPHY, x, y)
+    w0 = np.ones(3)
+    edges = _edges(_HOMOGRAPHY, 40, seed=8)
+    h, resid, eres = kernels.fit_model(
+        x, y, px, py, w0, w0 > 0, np.eye(3), 8, 30, 1.0, 2.0, 1e-13, edges, edges[:, 5] > 0
+    )
+    np.testing.assert_allclose(h, _HOMOGRAPHY, atol=1e-8)
+    np.testing.assert_allclose(resid, 0.0, atol=1e-8)
+    np.testing.assert_allclose(eres, 0.0, atol=1e-8)
+
+
+def test_an_edge_gives_one_equation_across_itself() -> None:
+    """A translation from vertical edges (normals along x) and two points: one solve is numpy's
+    weighted least squares with one row per edge, the x row alone (the along-edge part, y, is
+    the start's and drops out)."""
+    t = np.array([[1.0, 0.0, 0.04], [0.0, 1.0, -0.02], [0.0, 0.0, 1.0]])
+    x, y = _points(2, seed=9)
+    px, py = _mapped(t, x, y)
+    ex_, ey_ = _points(6, seed=10)
+    rng = np.random.default_rng(11)
+    edges = np.stack(
+        [ex_, ey_, np.ones(6), np.zeros(6), ex_ + 0.04 + rng.normal(0, 0.01, 6), np.full(6, 0.5)],
+        axis=1,
+    )
+    w0 = np.ones(2)
+    h, _, _ = kernels.fit_model(
+        x, y, px, py, w0, w0 > 0, np.eye(3), 2, 1, 1.0, 2.0, 0.0, edges, edges[:, 5] > 0
+    )
+    # Unknowns (tx, ty): points give tx = px - x and ty = py - y; an edge gives tx = pn - x.
+    a = np.concatenate([np.tile([1.0, 0.0], (2, 1)), np.tile([0.0, 1.0], (2, 1)),
+                        np.tile([1.0, 0.0], (6, 1))])  # fmt: skip
+    b = np.concatenate([px - x, py - y, edges[:, 4] - ex_])
+    sw = np.sqrt(np.concatenate([w0, w0, edges[:, 5]]))
+    q = np.linalg.lstsq(a * sw[:, None], b * sw, rcond=None)[0]
+    np.testing.assert_allclose(h[:2, 2], q, rtol=1e-12, atol=1e-12)
+
+
+def test_fit_model_gives_outlying_edges_no_pull() -> None:
+    """Ten of 40 edges measured 0.3 off (a moving object's edges): once beyond the cut-off they
+    weigh nothing and the fit is the others' homography exactly."""
+    x, y = _points(20, seed=12)
+    px, py = _mapped(_HOMOGRAPHY, x, y)
+    edges = _edges(_HOMOGRAPHY, 40, seed=13)
+    edges[:10, 4] += 0.3
+    w0 = np.ones(20)
+    h, _, eres = kernels.fit_model(
+        x, y, px, py, w0, w0 > 0, np.eye(3), 8, 20, 0.02, 0.15, 1e-12, edges, edges[:, 5] > 0
+    )
+    np.testing.assert_allclose(h, _HOMOGRAPHY, atol=1e-9)
+    assert (np.abs(eres[:10]) > 0.2).all()
+    np.testing.assert_allclose(eres[10:], 0.0, atol=1e-9)
