@@ -111,6 +111,11 @@ class DetectConfig(_Section):
     # (0: on its plain speed alone; an edge that merely slides along itself does not).
     own_change_speed_ratio: float = Field(0.45, ge=0.0, le=1.0)
     max_area_fraction: float = Field(0.25, gt=0.0, le=1.0)  # larger blobs are a bad ego fit
+    # A confirmed track the motion cue misses in a frame is still present where, around its
+    # predicted position, the motion-compensated difference changed presence_ratio times what
+    # the blocks around show and by presence_min_change grey levels (cue "change"; 0: off).
+    presence_ratio: float = Field(8.0, ge=0.0)
+    presence_min_change: float = Field(8.0, ge=0.0)
     # Without a valid ego-motion, each patch of trusted blocks is taken against the median
     # residual of the trusted blocks outside it, where there are enough (off: against the held
     # or no motion alone).

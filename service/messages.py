@@ -70,7 +70,8 @@ class EgoMotion:
 @dataclass(frozen=True, slots=True)
 class Detection:
     """One object: blocks whose residual speed exceeded the threshold, 8-connected (cue "motion"),
-    or a spot on a plain background that loomed or drifted against it (cue "appearance")."""
+    a spot on a plain background that loomed or drifted against it (cue "appearance"), or a
+    confirmed track still present in the motion-compensated difference (cue "change")."""
 
     bbox_px: tuple[int, int, int, int]  # x, y, w, h in input-frame pixels
     center_px: tuple[float, float]
@@ -85,8 +86,10 @@ class Detection:
     # not told from the background. Looming is measured on it: a bird's span holds as its
     # wings beat, while its area halves.
     span_px: float = 0.0
-    # What found it: "motion" (residual flow, the paper's cue) or "appearance" (a spot on a
-    # plain background that loomed or drifted against it: service/vision/appearance.py).
+    # What found it: "motion" (residual flow, the paper's cue), "appearance" (a spot on a
+    # plain background that loomed or drifted against it: service/vision/appearance.py) or
+    # "change" (a confirmed track's presence in the motion-compensated difference where the
+    # motion cue missed it this frame: its box holds the old and new place, so no size).
     cue: str = "motion"
 
 

@@ -15,7 +15,7 @@ objects.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -265,6 +265,54 @@ def detect(
         return (), threshold, state, res
     excess = np.maximum(tested, np.where(significant & ~(tested > local), plain, 0.0)) / local
     return _objects(flow, res, significant, excess, gx=gx, gy=gy), threshold, state, res
+
+
+def present_at_tracks(
+    flow: FlowField,
+    res: Residual,
+    change: Change,
+    cfg: DetectConfig,
+    *,
+    focus: Sequence[Focus],
+    objects: Sequence[Detection],
+) -> tuple[Detection, ...]:
+    """Where confirmed tracks (``focus``: their predicted positions) that no detection of this
+    frame (``objects``) is near still show in the motion-compensated difference: the blocks
+    around each prediction (inner blocks, their content in view before) that changed
+    ``cfg.presence_ratio`` times what the blocks around them show, and by
+    ``cfg.presence_min_change`` grey levels, 8-connected (cue "change").
+
+    A slow or faint object over texture (a bird gliding over a field) drags the flow of its
+    blocks only partly along: its residual falls below the threshold in many frames while the
+    difference still shows it there, where the track expects it. Only a confirmed track's
+    presence: the difference alone (a misregistered edge changes as much) starts nothing.
+    """
+    if cfg.presence_ratio <= 0 or not focus:
+        return ()
+    free = [
+        f
+        for f in focus
+        if not any(
+            abs(o.center_px[0] - f.x_px) <= f.radius_px
+            and abs(o.center_px[1] - f.y_px) <= f.radius_px
+            for o in objects
+        )
+    ]
+    if not free:
+        return ()
+    gx, gy = _centres(flow)
+    where = _focus_mask(free, gx, gy) & _in_view(flow, res, gx, gy)
+    where[0, :] = where[-1, :] = False
+    where[:, 0] = where[:, -1] = False
+    where &= change.peak > cfg.presence_min_change
+    if not where.any():
+        return ()
+    ratio = _change_ratio(change.peak, where, change.typical)
+    present = where & (ratio > cfg.presence_ratio)
+    if not present.any():
+        return ()
+    found = _objects(flow, res, present, ratio / cfg.presence_ratio, gx=gx, gy=gy)
+    return tuple(replace(o, cue="change") for o in found)
 
 
 def _against_the_rest(res: Residual, trusted: NDArray[np.bool_]) -> Residual:

@@ -42,6 +42,7 @@ from service.vision.detect import (
     change_per_block,
     change_ratio,
     detect,
+    present_at_tracks,
 )
 from service.vision.egomotion import Pinhole, fit_egomotion, no_motion, predict
 from service.vision.extent import block_size_px, refine_extent
@@ -351,6 +352,8 @@ class Perceiver:
             objects = tuple(refine_extent(o, gray, flow.block_px, dc, change) for o in objects)
         else:
             objects = tuple(replace(o, size_px=block_size_px(o)) for o in objects)
+        if change is not None and ego.valid:
+            objects += present_at_tracks(flow, residual, change, dc, focus=focus, objects=objects)
         ac = self._cfg.appearance
         if ac.enabled and gray is not None:
             candidates = find_candidates(gray, ac)

@@ -241,7 +241,11 @@ def update(
             fx, fy = own[matched[ti]]
             history = ((t.history << 1) | 1) & window_mask
             good = ((t.consistent << 1) | agrees) & window_mask
-            sizes = (*t.sizes, (t.age, math.log(_size(d))))[-cfg.growth_frames :]
+            # A presence (the change cue, at the predicted position) is no measure of size.
+            measured = d.cue != "change"
+            sizes = t.sizes
+            if measured:
+                sizes = (*t.sizes, (t.age, math.log(_size(d))))[-cfg.growth_frames :]
             spans = _with_span(t.spans, t.age, d, cfg.growth_frames)
             g = cfg.growth_alpha
             out.append(
@@ -250,7 +254,7 @@ def update(
                     center=d.center_px,
                     velocity=((1 - a) * t.velocity[0] + a * fx, (1 - a) * t.velocity[1] + a * fy),
                     residual=((1 - a) * t.residual[0] + a * vx, (1 - a) * t.residual[1] + a * vy),
-                    size_px=_size(d),
+                    size_px=_size(d) if measured else t.size_px,
                     bbox=d.bbox_px,
                     history=history,
                     consistent=good,
@@ -261,7 +265,11 @@ def update(
                     anchors=anchors,
                     sizes=sizes,
                     spans=spans,
-                    growth=(1 - g) * t.growth + g * _slope(_growth_points(sizes, spans)),
+                    growth=(
+                        (1 - g) * t.growth + g * _slope(_growth_points(sizes, spans))
+                        if measured
+                        else t.growth
+                    ),
                     last=d,
                 )
             )

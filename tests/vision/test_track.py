@@ -130,6 +130,27 @@ def test_growth_comes_from_the_measured_size_not_the_blocks() -> None:
     assert track.growth_per_frame == pytest.approx(math.log(1.02), rel=0.05)
 
 
+def test_a_presence_keeps_the_track_but_measures_no_size() -> None:
+    """Every third frame the object is seen only by the change cue (its old and new place
+    together: a box three times its size): the track keeps those hits, yet its size and growth
+    rate (3% a frame) are those of the measured hits alone."""
+    cfg = TrackConfig(growth_alpha=1.0)
+    frames = []
+    for k in range(21):
+        det = replace(_det(320.0, 240.0, vx=0.0, size=32), size_px=10.0 * 1.03**k)
+        if k % 3 == 2:
+            det = replace(det, size_px=30.0 * 1.03**k, cue="change")
+        frames.append((det,))
+    out = _run(frames, cfg)
+    track = out[-1][0]
+    assert track.last_detection is not None
+    assert track.last_detection.cue == "change"
+    assert track.hits == 21
+    assert track.growth_per_frame == pytest.approx(math.log(1.03), rel=0.1)
+    measured = [10.0 * 1.03**k for k in range(21) if k % 3 != 2]
+    assert track.size_px == pytest.approx(float(np.median(measured[-5:])))  # of the last 5
+
+
 def test_a_tracks_size_is_the_median_of_its_recent_hits() -> None:
     """One bad extent (an object half hidden, a wing edge-on) does not set the track's size."""
     sizes = [12.0, 12.5, 3.0, 13.0, 12.0]
