@@ -55,6 +55,7 @@ _GROUP_FRACTION = 0.3  # of the agreeing blocks: a group this small may be an ob
 # than the model it replaces, plus a little (the block flow's own noise).
 _ROTATION_RMS_RATIO = 1.2
 _ROTATION_RMS_SLACK_PX = 0.05
+_EDGE_SUPPORT = 0.5  # of a block: what an edge counts towards the support (one component of two)
 _PARAMS = {"translation": 2, "similarity": 4, "affine": 6, "homography": 8}
 
 
@@ -323,7 +324,10 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     n_blocks = max(good.size, 1)
     total_w = float(fw[np.isfinite(fw)].sum())
     idx = np.flatnonzero(good)
-    if len(idx) < _MIN_BLOCKS or len(idx) < cfg.min_support * n_blocks:
+    # An edge fixes one component of the motion where a block fixes two: it counts half
+    # towards the support (the blocks of the field that agree).
+    n_edges = edges.flat.size if edges is not None and cfg.edges else 0
+    if len(idx) < _MIN_BLOCKS or len(idx) + _EDGE_SUPPORT * n_edges < cfg.min_support * n_blocks:
         return EgoMotion(cfg.model, IDENTITY.copy(), False, 0.0, 0.0)
     if len(idx) > _MAX_FIT_BLOCKS:
         idx = idx[:: -(-len(idx) // _MAX_FIT_BLOCKS)]
@@ -395,18 +399,20 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
             n_in = int(inlier.sum())
     in_w = float((w0 * inlier).sum())
     fraction = in_w / max(float(w0.sum()), 1e-12)
+    agreeing = n_in * (good.sum() / len(idx))  # subsampling thins evenly: the whole field's
     if erows.shape[0]:
         h_final = t @ matrix @ t_inv
         e_in = np.abs(kernels.edge_residuals(h_final / h_final[2, 2], erows)) <= inlier_n
         we = erows[:, 5]
         fraction = (in_w + float((we * e_in).sum())) / max(float(w0.sum() + we.sum()), 1e-12)
+        agreeing += _EDGE_SUPPORT * int(e_in.sum()) * n_edges / erows.shape[0]
     wts = w0 * inlier + 1e-12  # np.average's arithmetic, without its checks
     rms = float(np.sqrt((resid**2 * wts).sum() / wts.sum())) * norm_px
     # Subsampling thins the blocks evenly: scale the kept weight back to the whole field.
     support = min(in_w * (good.sum() / len(idx)) / max(total_w, 1e-12), 1.0)
     valid = (
         n_in >= _MIN_BLOCKS
-        and n_in * (good.sum() / len(idx)) >= cfg.min_support * n_blocks
+        and agreeing >= cfg.min_support * n_blocks
         and fraction >= cfg.min_inlier_fraction
         and np.isfinite(matrix).all()
     )

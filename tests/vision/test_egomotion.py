@@ -286,3 +286,24 @@ def test_edges_that_disagree_count_against_the_fit() -> None:
         edges=_wall_edges(other),
     )  # fmt: skip
     assert not ego.valid
+
+
+def test_agreeing_edges_count_half_a_block_towards_the_support() -> None:
+    """16 trusted blocks are too few to support a fit over a 1200-block field (2% is 24); with
+    the wall's 640 edges agreeing (half a block each) the fit is supported and valid, and exact
+    over the frame; with 20 edges (10 blocks' worth: 26 in all) it is too, with 10 (21) not."""
+    truth = _rotation(1.0)
+    u, v = _field(truth, noise_px=0.05, seed=4)
+    weight = np.zeros(u.shape, np.float32)
+    weight[1:5, 1:5] = 0.8
+    xs, ys = _grid()
+    norm = 0.5 * float(np.hypot(W, H))
+    assert not fit_egomotion(u, v, weight, xs, ys, EgoMotionConfig(), norm_px=norm).valid
+    wall = _wall_edges(truth)
+    ego = fit_egomotion(u, v, weight, xs, ys, EgoMotionConfig(), norm_px=norm, edges=wall)
+    assert ego.valid
+    assert _flow_error(ego.matrix, truth) < 0.1
+    for n, valid in ((20, True), (10, False)):
+        few = EdgeNormals(wall.flat[:n], wall.ex[:n], wall.ey[:n], wall.normal[:n], wall.weight[:n])
+        got = fit_egomotion(u, v, weight, xs, ys, EgoMotionConfig(), norm_px=norm, edges=few)
+        assert got.valid is valid
