@@ -316,6 +316,9 @@ def test_without_an_ego_fit_a_lone_object_on_blank_sky_stays() -> None:
         ]
 
 
+_PRESENCE = DetectConfig(presence_ratio=8.0)  # off by default
+
+
 def _presence_scene() -> tuple[FlowField, Residual, Change]:
     """A still scene whose compensated difference is 2 grey levels but 24 at blocks (10, 10)
     and (10, 11), and 24 at (20, 30), far from anything tracked."""
@@ -332,27 +335,27 @@ def test_a_confirmed_track_stays_present_where_the_difference_shows_it() -> None
     "change", centred between them); the changed block nobody expects starts nothing."""
     field, res, change = _presence_scene()
     focus = [Focus(175.5, 167.5, 24.0)]
-    found = present_at_tracks(field, res, change, DetectConfig(), focus=focus, objects=())
+    found = present_at_tracks(field, res, change, _PRESENCE, focus=focus, objects=())
     assert len(found) == 1
     assert found[0].cue == "change"
     assert found[0].center_px == pytest.approx((175.5, 167.5), abs=1.0)
     assert found[0].area_blocks == 2
-    assert present_at_tracks(field, res, change, DetectConfig(), focus=(), objects=()) == ()
+    assert present_at_tracks(field, res, change, _PRESENCE, focus=(), objects=()) == ()
 
 
 def test_presence_needs_a_miss_a_large_change_and_the_option_on() -> None:
     """No presence where a detection of this frame is near the track already, where the change
     is below presence_min_change grey levels or presence_ratio times its surroundings', or
-    with presence_ratio 0 (off)."""
+    with presence_ratio 0 (off: the default)."""
     field, res, change = _presence_scene()
     focus = [Focus(175.5, 167.5, 24.0)]
     seen = Detection((160, 160, 32, 16), (176.0, 168.0), (1.0, 0.0), 0.0, 2, 1.5)
-    cfg = DetectConfig()
+    cfg = _PRESENCE
     assert present_at_tracks(field, res, change, cfg, focus=focus, objects=(seen,)) == ()
     for off in (
-        DetectConfig(presence_min_change=30.0),
-        DetectConfig(presence_ratio=15.0),
-        DetectConfig(presence_ratio=0.0),
+        _PRESENCE.model_copy(update={"presence_min_change": 30.0}),
+        _PRESENCE.model_copy(update={"presence_ratio": 15.0}),
+        DetectConfig(),
     ):
         assert present_at_tracks(field, res, change, off, focus=focus, objects=()) == ()
     assert present_at_tracks(field, res, change, cfg, focus=focus, objects=())
