@@ -183,8 +183,11 @@ class FlowEstimator:
         prior = self._last.vectors if self._last is not None else None
         bf = block_flow(self._prev, pre.image, fc, prior=prior, predicted=self._predicted)
         field = _to_field(bf, frame_id, t_capture, (h, w), pre.scale)
-        edges = edge_normals(bf, fc, self._cfg.egomotion.min_weight)
-        ego = self._ego.fit(field, replace(edges, normal=edges.normal * np.float32(pre.scale)))
+        edges = None
+        if self._cfg.egomotion.edges:  # their normal flow in input-frame px, as the field's
+            edges = edge_normals(bf, fc, self._cfg.egomotion.min_weight)
+            edges = replace(edges, normal=edges.normal * np.float32(pre.scale))
+        ego = self._ego.fit(field, edges)
         change = _compensated_difference(self._prev, pre.image, ego.matrix, pre.scale)
         blocks = change_per_block(change, bf.u.shape, bf.block_px)
         predicted = _working_prediction(bf, ego.matrix, pre.scale)

@@ -243,16 +243,25 @@ def _wall_edges(truth: F64) -> EdgeNormals:
     return EdgeNormals(flat, ex, ey, normal, np.full(flat.size, 0.8, np.float32))
 
 
+def _rolling_corner(
+    side: int, noise_px: float, seed: int
+) -> tuple[F64, NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """The camera rolls by 1 degree; only a ``side`` x ``side`` corner of blocks (from the
+    second row and column) is trusted: (truth, u, v, weight)."""
+    truth = _rotation(1.0)
+    u, v = _field(truth, noise_px=noise_px, seed=seed)
+    weight = np.zeros(u.shape, np.float32)
+    weight[1 : 1 + side, 1 : 1 + side] = 0.8
+    return truth, u, v, weight
+
+
 @pytest.mark.parametrize("use_edges", [True, False])
 def test_edges_fix_what_a_corner_of_trusted_blocks_cannot(use_edges: bool) -> None:
     """The camera rolls by 1 degree; the only trusted blocks are 25 in the top left corner (0.2 px
     of noise), the rest is blank sky over a corrugated wall. The corner alone fixes a similarity
     that is 0.8 px off at the far corner; the wall's stripes and roof line, known only across
     themselves, make it exact to a few hundredths. With ``edges`` off they are ignored."""
-    truth = _rotation(1.0)
-    u, v = _field(truth, noise_px=0.2, seed=3)
-    weight = np.zeros(u.shape, np.float32)
-    weight[1:6, 1:6] = 0.8
+    truth, u, v, weight = _rolling_corner(5, noise_px=0.2, seed=3)
     xs, ys = _grid()
     norm = 0.5 * float(np.hypot(W, H))
     plain = fit_egomotion(u, v, weight, xs, ys, EgoMotionConfig(), norm_px=norm)
@@ -274,10 +283,7 @@ def test_edges_that_disagree_count_against_the_fit() -> None:
     """The same corner, but the wall moves 3 px a frame against the corner's motion: its edges
     do not join the fit, and their weight (most of the trusted and edge weight) makes the share
     that agrees too small: the fit is not valid rather than the corner's motion for the frame."""
-    truth = _rotation(1.0)
-    u, v = _field(truth, noise_px=0.2, seed=3)
-    weight = np.zeros(u.shape, np.float32)
-    weight[1:6, 1:6] = 0.8
+    truth, u, v, weight = _rolling_corner(5, noise_px=0.2, seed=3)
     other = truth.copy()
     other[0, 2] += 3.0
     xs, ys = _grid()
@@ -292,10 +298,7 @@ def test_agreeing_edges_count_half_a_block_towards_the_support() -> None:
     """16 trusted blocks are too few to support a fit over a 1200-block field (2% is 24); with
     the wall's 640 edges agreeing (half a block each) the fit is supported and valid, and exact
     over the frame; with 20 edges (10 blocks' worth: 26 in all) it is too, with 10 (21) not."""
-    truth = _rotation(1.0)
-    u, v = _field(truth, noise_px=0.05, seed=4)
-    weight = np.zeros(u.shape, np.float32)
-    weight[1:5, 1:5] = 0.8
+    truth, u, v, weight = _rolling_corner(4, noise_px=0.05, seed=4)
     xs, ys = _grid()
     norm = 0.5 * float(np.hypot(W, H))
     assert not fit_egomotion(u, v, weight, xs, ys, EgoMotionConfig(), norm_px=norm).valid
