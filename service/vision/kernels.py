@@ -526,19 +526,24 @@ def _matrix(params: int, q: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 @numba.njit(cache=True, nogil=True)
+def _map_point(h: NDArray[np.float64], x: float, y: float) -> tuple[float, float]:
+    """Where the model ``h`` maps (``x``, ``y``); a denominator within 1e-9 of zero counts as
+    1e-9."""
+    den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+    if not abs(den) > 1e-9:
+        den = 1e-9
+    return (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
+
+
+@numba.njit(cache=True, nogil=True)
 def edge_residuals(h: NDArray[np.float64], edges: NDArray[np.float64]) -> NDArray[np.float64]:
     """Each edge's residual across itself under the model ``h``: e . h(x) - e . x_prev, for
     ``edges`` (m, 6) rows of x, y, ex, ey, e . x_prev and weight (see ``fit_model``)."""
     m = edges.shape[0]
     out = np.empty(m, np.float64)
     for j in range(m):
-        x, y, ex, ey, pn = edges[j, 0], edges[j, 1], edges[j, 2], edges[j, 3], edges[j, 4]
-        den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
-        if not abs(den) > 1e-9:
-            den = 1e-9
-        hx = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den
-        hy = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
-        out[j] = ex * hx + ey * hy - pn
+        hx, hy = _map_point(h, edges[j, 0], edges[j, 1])
+        out[j] = edges[j, 2] * hx + edges[j, 3] * hy - edges[j, 4]
     return out
 
 
@@ -620,11 +625,7 @@ def fit_model(
                 continue
             x, y, ex, ey = edges[j, 0], edges[j, 1], edges[j, 2], edges[j, 3]
             # Where it was: across the edge as measured, along it as the model says.
-            den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
-            if not abs(den) > 1e-9:
-                den = 1e-9
-            hx = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den
-            hy = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
+            hx, hy = _map_point(h, x, y)
             off = edges[j, 4] - (ex * hx + ey * hy)
             bx, by = _rows(params, x, y, hx + ex * off, hy + ey * off, rx, ry)
             b = ex * bx + ey * by

@@ -241,7 +241,8 @@ def update(
             fx, fy = own[matched[ti]]
             history = ((t.history << 1) | 1) & window_mask
             good = ((t.consistent << 1) | agrees) & window_mask
-            # A presence (the change cue, at the predicted position) is no measure of size.
+            # A presence (the change cue: its box holds the old and the new place) measures
+            # no size.
             measured = d.cue != "change"
             sizes = t.sizes
             if measured:
