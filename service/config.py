@@ -114,7 +114,7 @@ class DetectConfig(_Section):
     # A confirmed track the motion cue misses in a frame is still present where, around its
     # predicted position, the motion-compensated difference changed presence_ratio times what
     # the blocks around show and by presence_min_change grey levels (cue "change"; 0: off).
-    presence_ratio: float = Field(0.0, ge=0.0)
+    presence_ratio: float = Field(8.0, ge=0.0)
     presence_min_change: float = Field(8.0, ge=0.0)
     # Without a valid ego-motion, each patch of trusted blocks is taken against the median
     # residual of the trusted blocks outside it, where there are enough (off: against the held

@@ -260,7 +260,7 @@ def _periodic_voronoi(seeds_px: NDArray[np.float64], size: int) -> NDArray[np.in
     _, labels = cv2.distanceTransformWithLabels(
         canvas, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
     )
-    labels = np.asarray(labels)
+    labels = np.asarray(labels, np.intp)
     lut = np.zeros(int(labels.max()) + 1, np.intp)
     lut[labels[rows, cols]] = ids
     return np.asarray(lut[labels[margin : margin + size, margin : margin + size]], dtype=np.intp)

@@ -174,7 +174,8 @@ def _extent(
     is from the background, whose spread is ``spread``); ``_OVERFLOW`` when it reaches a side
     of the window where the frame goes on; None when nothing reliable comes out."""
     mask = (diff > max(cfg.extent_k_spread * spread, cfg.extent_min_contrast)).astype(np.uint8)
-    count, labels = cv2.connectedComponents(mask, connectivity=8)
+    count, labels_mat = cv2.connectedComponents(mask, connectivity=8)
+    labels = np.asarray(labels_mat, np.intp)
     # The object: the components that reach into the detection's own blocks.
     keep = np.bincount(labels[win.core].ravel(), minlength=count) > 0
     keep[0] = False  # the background

@@ -125,3 +125,30 @@ def test_the_cli_prints_json(capsys: pytest.CaptureFixture[str]) -> None:
     )
     assert code == 0
     assert json.loads(capsys.readouterr().out).keys() >= KEYS
+
+
+def test_a_tracks_presence_in_the_difference_keeps_slow_objects_over_ground_reported() -> None:
+    """The suite's pan over ground (three objects over the texture, whose blocks' flow partly
+    follows the ground): with the presence cue (the default) the confirmed tracks are reported
+    in a tenth more of the counted frames than without it (measured: 298 against 241 of 339),
+    at the cost of at most one false alarm more (3 against 2); the cue's own hits (cue
+    "change") are among what is reported."""
+    (seq,) = [
+        s for s in ev.synthetic_sequences(24, 120, 640, 480) if s.name.endswith("12-pan-ground")
+    ]
+    on = Config().vision
+    assert on.detect.presence_ratio > 0
+    off = on.model_copy(update={"detect": on.detect.model_copy(update={"presence_ratio": 0.0})})
+    result = ev.run_sequence(seq, on)  # the flow step is the same either way
+    with_cue, without = ev.score(result, on, seq.fps), ev.score(result, off, seq.fps)
+    assert with_cue.counted == without.counted > 200
+    assert with_cue.detected >= without.detected + 0.1 * with_cue.counted
+    assert with_cue.false_alarms <= without.false_alarms + 1
+    perceiver = ev.Perceiver(on, seq.fps)
+    cues = {
+        t.last_detection.cue
+        for fl in result.flows
+        for t in perceiver.step(fl).tracks.tracks
+        if t.confirmed and t.last_detection is not None
+    }
+    assert "change" in cues

@@ -316,7 +316,7 @@ def test_without_an_ego_fit_a_lone_object_on_blank_sky_stays() -> None:
         ]
 
 
-_PRESENCE = DetectConfig(presence_ratio=8.0)  # off by default
+_PRESENCE = DetectConfig()  # on by default: presence_ratio 8
 
 
 def _presence_scene() -> tuple[FlowField, Residual, Change]:
@@ -346,7 +346,7 @@ def test_a_confirmed_track_stays_present_where_the_difference_shows_it() -> None
 def test_presence_needs_a_miss_a_large_change_and_the_option_on() -> None:
     """No presence where a detection of this frame is near the track already, where the change
     is below presence_min_change grey levels or presence_ratio times its surroundings', or
-    with presence_ratio 0 (off: the default)."""
+    with presence_ratio 0 (off)."""
     field, res, change = _presence_scene()
     focus = [Focus(175.5, 167.5, 24.0)]
     seen = Detection((160, 160, 32, 16), (176.0, 168.0), (1.0, 0.0), 0.0, 2, 1.5)
@@ -355,7 +355,7 @@ def test_presence_needs_a_miss_a_large_change_and_the_option_on() -> None:
     for off in (
         _PRESENCE.model_copy(update={"presence_min_change": 30.0}),
         _PRESENCE.model_copy(update={"presence_ratio": 15.0}),
-        DetectConfig(),
+        _PRESENCE.model_copy(update={"presence_ratio": 0.0}),
     ):
         assert present_at_tracks(field, res, change, off, focus=focus, objects=()) == ()
     assert present_at_tracks(field, res, change, cfg, focus=focus, objects=())
