@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from service.config import Config
+from service.vision.pipeline import Perceiver
 from tools import evaluate as ev
 
 KEYS = {"pd_frame", "pd_object", "fa_per_frame", "fps", "ms_per_frame", "frames", "by_motion"}
@@ -144,7 +145,7 @@ def test_a_tracks_presence_in_the_difference_keeps_slow_objects_over_ground_repo
     assert with_cue.counted == without.counted > 200
     assert with_cue.detected >= without.detected + 0.1 * with_cue.counted
     assert with_cue.false_alarms <= without.false_alarms + 1
-    perceiver = ev.Perceiver(on, seq.fps)
+    perceiver = Perceiver(on, seq.fps)
     cues = {
         t.last_detection.cue
         for fl in result.flows
