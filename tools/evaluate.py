@@ -15,7 +15,10 @@ at all: what is reported there is neither a detection nor a false alarm (``unlab
 Reported objects are confirmed tracks detected in the frame. A reported object matches a truth
 box when their boxes overlap after growing the truth box by ``MATCH_MARGIN_PX``; any reported
 object that matches no truth is a false alarm. The JSON also breaks the figures down by
-sequence (``by_sequence``). ``--plot DIR`` writes the ROC over K (eq. 4's threshold) and
+sequence (``by_sequence``), and every group's ``misses`` says why its counted frames that were
+not reported were missed: "unconfirmed" (a detection of the frame covered the object, but no
+confirmed track reported it), "undetected" (nothing did) or "no_ego" (nothing did, and the
+ego-motion was not fitted); the table shows them as u/d/e. ``--plot DIR`` writes the ROC over K (eq. 4's threshold) and
 annotated frames as in the paper's Fig. 3 (a red box and a green centre per reported object,
 the truth in thin yellow): every 30th frame, and frames with a false alarm or a missed object,
 so that false alarms can be looked at before anything is tuned away.
@@ -44,7 +47,7 @@ from service.config import Config, DetectConfig, VisionConfig, load_config
 from service.decision.geometry import CameraModel
 from service.messages import FlowField, Tracks
 from service.runtime import set_up_frame_path
-from service.vision.pipeline import FlowEstimator, Perceiver
+from service.vision.pipeline import FlowEstimator, Perceiver, Perception
 
 MATCH_MARGIN_PX = 8
 MIN_SIZE_PX = 4.0
@@ -55,6 +58,7 @@ REAL_DIR = DATA_DIR / "svanstrom_visible"
 K_SWEEP = (2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
 SAMPLES_PER_SEQUENCE = 3  # of each kind (frame, false_alarm, miss), with --plot
 MAX_SAMPLE_FILES = 40  # of each kind in all
+MISS_KINDS = ("unconfirmed", "undetected", "no_ego")  # why a counted truth was not reported
 
 Box = tuple[float, float, float, float]
 
@@ -95,6 +99,8 @@ class Tally:
     false_alarms: int = 0
     unlabelled: int = 0  # frames without a label, not scored
     per_object: dict[str, list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
+    # Counted truths not reported, by why (MISS_KINDS), where the frame's perception was given.
+    misses: dict[str, int] = field(default_factory=lambda: dict.fromkeys(MISS_KINDS, 0))
 
     def add(self, other: Tally) -> None:
         self.frames += other.frames
@@ -105,6 +111,8 @@ class Tally:
         for key, (n, d) in other.per_object.items():
             self.per_object[key][0] += n
             self.per_object[key][1] += d
+        for kind, n in other.misses.items():
+            self.misses[kind] += n
 
     def summary(self) -> dict[str, Any]:
         objects = [d / n for n, d in self.per_object.values() if n > 0]
@@ -117,6 +125,7 @@ class Tally:
             "objects": len(objects),
             "false_alarms": self.false_alarms,
             "unlabelled_frames": self.unlabelled,
+            "misses": dict(self.misses),
         }
 
 
@@ -141,8 +150,13 @@ def reported_boxes(tracks: Tracks) -> list[Box]:
 
 
 def score_frame(
-    reported: Sequence[Box], truths: Sequence[TruthObject] | None, tally: Tally
+    reported: Sequence[Box],
+    truths: Sequence[TruthObject] | None,
+    tally: Tally,
+    perception: Perception | None = None,
 ) -> None:
+    """Count one frame into ``tally``; with the frame's ``perception``, each counted truth that
+    is not reported also counts by why (``miss_kind``)."""
     if truths is None:
         tally.unlabelled += 1
         return
@@ -158,7 +172,19 @@ def score_frame(
             if hits:
                 tally.detected += 1
                 entry[1] += 1
+            elif perception is not None:
+                tally.misses[miss_kind(truth.bbox, perception)] += 1
     tally.false_alarms += len(reported) - len(matched_reports)
+
+
+def miss_kind(truth: Box, perception: Perception) -> str:
+    """Why a truth is not reported in this frame: a detection of the frame covers it but no
+    confirmed track reports it ("unconfirmed": a track's first frames, or a track that broke),
+    or nothing detected it, with the ego-motion fitted ("undetected") or not ("no_ego")."""
+    dets = perception.detections
+    if any(_overlaps(_box(d.bbox_px), truth, MATCH_MARGIN_PX) for d in dets.objects):
+        return "unconfirmed"
+    return "undetected" if dets.ego.valid else "no_ego"
 
 
 # --- suites -------------------------------------------------------------------------------------
@@ -399,7 +425,8 @@ def score(result: SequenceResult, vision: VisionConfig, fps: float) -> Tally:
     perceiver = Perceiver(vision, fps)
     tally = Tally()
     for fl, truths in zip(result.flows, result.truths, strict=True):
-        score_frame(reported_boxes(perceiver.step(fl).tracks), truths, tally)
+        perception = perceiver.step(fl)
+        score_frame(reported_boxes(perception.tracks), truths, tally, perception)
     return tally
 
 
@@ -474,14 +501,24 @@ def print_table(
         f"flow {res['flow_ms_per_frame']:.2f}, perception {res['perceive_ms_per_frame']:.2f})"
     )
     cols = ("pd_frame", "pd_object", "fa_per_frame", "counted", "objects", "false_alarms", "frames")
-    print(f"  {group_label:<12}" + "".join(f"{c:>14}" for c in cols))
+    head = "".join(f"{c:>14}" for c in cols) + f"{'misses u/d/e':>16}"
+    print(f"  {group_label:<12}" + head)
     rows = [*res["by_motion"].items(), ("ALL", res)]
     for g, r in rows:
-        print(f"  {g:<12}" + "".join(f"{_fmt(r[c]):>14}" for c in cols))
+        print(f"  {g:<12}" + _row(r, cols))
     if per_sequence:
-        print(f"\n  {'sequence':<34}" + "".join(f"{c:>14}" for c in cols))
+        print(f"\n  {'sequence':<34}" + head)
         for seq, r in res["by_sequence"].items():
-            print(f"  {seq:<34}" + "".join(f"{_fmt(r[c]):>14}" for c in cols))
+            print(f"  {seq:<34}" + _row(r, cols))
+    print(
+        "  misses: counted frames not reported, as u (a detection covered it, no confirmed "
+        "track reported it) / d (undetected) / e (undetected, no ego-motion fitted)"
+    )
+
+
+def _row(r: dict[str, Any], cols: Sequence[str]) -> str:
+    misses = "/".join(str(r["misses"][k]) for k in MISS_KINDS)
+    return "".join(f"{_fmt(r[c]):>14}" for c in cols) + f"{misses:>16}"
 
 
 def write_plots(res: dict[str, Any], out_dir: Path, title: str) -> list[Path]:

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from service.config import Config
-from service.vision.pipeline import Perceiver
+from service.messages import Detection, Detections, EgoMotion, Tracks
+from service.vision.pipeline import Perceiver, Perception
 from tools import evaluate as ev
 
 KEYS = {"pd_frame", "pd_object", "fa_per_frame", "fps", "ms_per_frame", "frames", "by_motion"}
@@ -34,6 +35,39 @@ def test_an_uncounted_truth_is_neither_a_hit_nor_a_miss() -> None:
     tally = ev.Tally()
     ev.score_frame([(100.0, 100.0, 16.0, 16.0)], [_truth((100.0, 100.0, 3.0, 3.0), False)], tally)
     assert (tally.counted, tally.false_alarms) == (0, 0)
+
+
+def _perceived(boxes: list[tuple[int, int, int, int]], ego_valid: bool) -> Perception:
+    """A frame's perception with detections at ``boxes`` and no track."""
+    ego = EgoMotion("homography", np.eye(3), ego_valid, 0.5, 0.1)
+    dets = tuple(
+        Detection(b, (b[0] + b[2] / 2, b[1] + b[3] / 2), (2.0, 0.0), 0.0, 1, 1.5) for b in boxes
+    )
+    return Perception(
+        Detections(7, 0.2, True, dets, 1.0, ego, (480, 640)),
+        Tracks(7, 0.2, True, (), (480, 640), ego_valid, 30.0),
+        None,
+    )
+
+
+def test_a_missed_truth_counts_by_why() -> None:
+    """An unreported counted truth that a detection of the frame covers is "unconfirmed"; one
+    nothing covers is "undetected", or "no_ego" where the ego-motion was not fitted; a reported
+    truth and an uncounted one count as no miss."""
+    tally = ev.Tally()
+    truth = (100.0, 100.0, 10.0, 10.0)
+    ev.score_frame([], [_truth(truth)], tally, _perceived([(104, 98, 16, 16)], True))
+    ev.score_frame([], [_truth(truth)], tally, _perceived([(300, 300, 16, 16)], True))
+    ev.score_frame([], [_truth(truth)], tally, _perceived([], False))
+    ev.score_frame([], [_truth(truth)], tally, _perceived([], True))
+    ev.score_frame([(100.0, 100.0, 16.0, 16.0)], [_truth(truth)], tally, _perceived([], True))
+    ev.score_frame([], [_truth(truth, False)], tally, _perceived([], True))
+    assert tally.misses == {"unconfirmed": 1, "undetected": 2, "no_ego": 1}
+    assert tally.counted - tally.detected == sum(tally.misses.values())
+    both = ev.Tally()
+    both.add(tally)
+    both.add(tally)
+    assert both.summary()["misses"] == {"unconfirmed": 2, "undetected": 4, "no_ego": 2}
 
 
 def test_a_frame_without_a_label_is_not_scored() -> None:
@@ -92,12 +126,18 @@ def test_evaluate_reports_the_keys(tiny: dict[str, object]) -> None:
 
 
 def test_evaluate_breaks_down_by_sequence(tiny: dict[str, object]) -> None:
-    """Every sequence has its own row, and the rows add up to the total."""
+    """Every sequence has its own row, and the rows add up to the total; every counted frame
+    not detected is a miss of one kind."""
     rows = tiny["by_sequence"]
     assert isinstance(rows, dict)
     assert len(rows) == 4
     assert sum(r["frames"] for r in rows.values()) == tiny["frames"]
     assert sum(r["false_alarms"] for r in rows.values()) == tiny["false_alarms"]
+    for r in [*rows.values(), tiny]:
+        assert set(r["misses"]) == set(ev.MISS_KINDS)
+        assert sum(r["misses"].values()) == r["counted"] - round(
+            (r["pd_frame"] or 0.0) * r["counted"]
+        )
 
 
 def test_evaluate_sweeps_k(tiny: dict[str, object]) -> None:
