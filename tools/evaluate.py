@@ -18,10 +18,11 @@ object that matches no truth is a false alarm. The JSON also breaks the figures 
 sequence (``by_sequence``), and every group's ``misses`` says why its counted frames that were
 not reported were missed: "unconfirmed" (a detection of the frame covered the object, but no
 confirmed track reported it), "undetected" (nothing did) or "no_ego" (nothing did, and the
-ego-motion was not fitted); the table shows them as u/d/e. ``--plot DIR`` writes the ROC over K (eq. 4's threshold) and
-annotated frames as in the paper's Fig. 3 (a red box and a green centre per reported object,
-the truth in thin yellow): every 30th frame, and frames with a false alarm or a missed object,
-so that false alarms can be looked at before anything is tuned away.
+ego-motion was not fitted); the table shows them as u/d/e. ``--plot DIR`` writes the ROC over
+K (eq. 4's threshold) and annotated frames as in the paper's Fig. 3 (a red box and a green
+centre per reported object, the truth in thin yellow): every 30th frame, and frames with a
+false alarm or a missed object, so that false alarms can be looked at before anything is tuned
+away.
 """
 
 from __future__ import annotations
