@@ -56,8 +56,8 @@ from numpy.typing import NDArray
 
 from service.config import AppearanceConfig
 from service.messages import Detection
+from service.vision import kernels
 from service.vision.egomotion import predict
-from service.vision.kernels import grow_spot
 from service.vision.numeric import inverse
 from service.vision.track import associate
 
@@ -149,23 +149,19 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
     ratio, which_of, xs, ys, around = (np.concatenate(parts) for parts in zip(*seeds, strict=True))
     # The highest ratio first (ties in the order found), as many as may be grown.
     best = np.argsort(-ratio, kind="stable")[: _SEEDS_PER_CANDIDATE * cfg.max_candidates]
-    top = zip(ratio[best].tolist(), which_of[best].tolist(), xs[best].tolist(),
-              ys[best].tolist(), around[best].tolist(), strict=True)  # fmt: skip
-    found: list[Candidate] = []
-    boxes: list[tuple[int, int, int, int]] = []  # (x0, y0, x1, y1) of the spots found
-    for r, which, x, y, mean in top:
-        if len(found) >= cfg.max_candidates:
-            break
-        for x0, y0, x1, y1 in boxes:
-            if x0 <= x < x1 and y0 <= y < y1:
-                break  # another maximum of a spot already found
-        else:
-            floor = max(cfg.min_contrast, cfg.min_ratio * mean)
-            spot = _grow(resp, which, (x, y), floor, cfg, ratio=r)
-            if spot is not None:
-                found.append(spot)
-                bx, by, bw, bh = spot.bbox_px
-                boxes.append((bx, by, bx + bw, by + bh))
+    chosen = np.stack([which_of[best], xs[best], ys[best]], axis=1).astype(np.int64)
+    floors = np.maximum(cfg.min_contrast, cfg.min_ratio * around[best].astype(np.float64))
+    index, boxes, measures = kernels.grow_seeds(
+        resp.line, resp.upright, chosen, floors, cfg.max_candidates, _grow_params(resp, cfg)
+    )
+    found = [
+        Candidate(
+            (int(bx), int(by), int(bw), int(bh)), (cx, cy), math.sqrt(area), span, contrast, r
+        )
+        for (bx, by, bw, bh), (cx, cy, area, span, contrast), r in zip(
+            boxes.tolist(), measures.tolist(), ratio[best[index]].tolist(), strict=True
+        )
+    ]
     return tuple(_to_input(c, level) for c in found)
 
 
@@ -201,17 +197,11 @@ class _Responses:
     side: int
 
 
-def _grow(
-    resp: _Responses,
-    which: int,
-    seed: tuple[int, int],
-    floor: float,
-    cfg: AppearanceConfig,
-    *,
-    ratio: float,
-) -> Candidate | None:
-    """The component of the ``which`` (0 dark, 1 bright) top-hat >= ``floor`` around the
-    ``seed`` pixel (of that ``ratio``), measured; None when it is no spot:
+def _grow_params(
+    resp: _Responses, cfg: AppearanceConfig
+) -> tuple[int, float, float, float, float, int, float, int, float]:
+    """What ``kernels.grow_seeds`` grows each seed with. A seed of the ``which`` (0 dark, 1
+    bright) top-hat grows into its component >= its floor, measured; none when it is no spot:
 
     - reaching half a line from the seed (a band, texture: the line did not remove it);
     - a streak (the far ground's fields squeezed into lines at the horizon; masts, wires);
@@ -228,15 +218,9 @@ def _grow(
     spread along the longest axis (sqrt(12 lambda_max), plus the pixel's own width): a bird's
     wingspan, which holds as its wings beat while its area halves. One compiled pass over a
     window of two lines (``kernels.grow_spot``): most seeds fail a test, and the window is a
-    few hundred pixels, far less work than a dozen OpenCV calls' overhead."""
-    x, y = seed
-    spot, bx, by, bw, bh, cx, cy, area, span, contrast = grow_spot(
-        resp.line[which],
-        resp.upright[which],
-        resp.line[1 - which],
-        x,
-        y,
-        floor,
+    few hundred pixels, far less work than a dozen OpenCV calls' overhead; the seeds go to it in
+    one call, with the test of whether one is inside a spot already found."""
+    return (
         resp.side // 2 + 1,
         cfg.max_aspect,
         _MIN_UPRIGHT,
@@ -247,9 +231,6 @@ def _grow(
         _PAD_PX,
         _SIZE_FRACTION,
     )
-    if not spot:
-        return None
-    return Candidate((bx, by, bw, bh), (cx, cy), math.sqrt(area), span, contrast, ratio)
 
 
 # --------------------------------------------------------------------------- candidate tracks

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from service.config import DetectConfig
 from service.messages import Detection, EgoMotion, FlowField
+from service.vision import kernels
 from service.vision.blockflow import principal_axes
 from service.vision.egomotion import predict
 from service.vision.numeric import median
@@ -33,7 +34,7 @@ _MIN_CHANGE = 0.05  # grey levels: a floor under the typical change (a noiseless
 _OWN_CHANGE = 2.0  # times the change bar: the block's own content, not its background's edge
 _RING = 2  # blocks: the ring of neighbours that says what the local background leaves behind
 _RING_DR, _RING_DC = (
-    np.array(d)
+    np.array(d, np.int64)
     for d in zip(
         *[
             (dr, dc)
@@ -158,13 +159,10 @@ def _change_ratio(peak: F32, where: NDArray[np.bool_], floor: float) -> F32:
     median over the ring of blocks two away (the local texture: a corrugated wall leaves more
     behind than sky), but never less than ``floor``, the frame's typical change. Zero
     elsewhere."""
-    rows, cols = peak.shape
-    r, c = np.nonzero(where)
-    pad = cv2.copyMakeBorder(peak, _RING, _RING, _RING, _RING, cv2.BORDER_REFLECT)
-    ring = pad[r[:, None] + _RING + _RING_DR[None, :], c[:, None] + _RING + _RING_DC[None, :]]
-    out = np.zeros((rows, cols), np.float32)
-    out[r, c] = peak[r, c] / np.maximum(np.median(ring, axis=1), floor)
-    return out
+    pad = np.asarray(
+        cv2.copyMakeBorder(peak, _RING, _RING, _RING, _RING, cv2.BORDER_REFLECT), np.float32
+    )
+    return kernels.ring_ratio(pad, np.ascontiguousarray(where), _RING_DR, _RING_DC, _RING, floor)
 
 
 def _aperture_speed(res: Residual, tensor: F32, floor: float) -> F32:

@@ -67,11 +67,17 @@ def no_motion(model: str = "none") -> EgoMotion:
 
 
 def predict(matrix: F64, xs: NDArray[np.floating], ys: NDArray[np.floating]) -> tuple[F64, F64]:
-    """Flow (u, v) the model predicts at current-frame points: x - model(x)."""
-    den = matrix[2, 0] * xs + matrix[2, 1] * ys + matrix[2, 2]
-    px = (matrix[0, 0] * xs + matrix[0, 1] * ys + matrix[0, 2]) / den
-    py = (matrix[1, 0] * xs + matrix[1, 1] * ys + matrix[1, 2]) / den
-    return np.asarray(xs - px, np.float64), np.asarray(ys - py, np.float64)
+    """Flow (u, v) the model predicts at current-frame points: x - model(x). ``xs`` and
+    ``ys`` broadcast against each other (a row of x and a column of y: the grid)."""
+    x = np.asarray(xs, np.float64)
+    y = np.asarray(ys, np.float64)
+    m = np.ascontiguousarray(matrix, np.float64)
+    if x.ndim == 2 and y.ndim == 2 and x.shape[0] == 1 and y.shape[1] == 1:  # the grid
+        return kernels.model_flow_grid(m, np.ravel(x), np.ravel(y))
+    if x.shape != y.shape:
+        x, y = np.broadcast_arrays(x, y)
+    u, v = kernels.model_flow(m, np.ravel(x), np.ravel(y))
+    return u.reshape(x.shape), v.reshape(x.shape)
 
 
 def _hypotheses(nx: F64, ny: F64, npx: F64, npy: F64, prior: F64 | None) -> F64:

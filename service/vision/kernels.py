@@ -10,6 +10,11 @@ and the HTTP endpoint stay responsive beside it). A spot's window is a few hundr
 and most seeds fail one of its tests early. The ego-motion fit solves the normal equations of a
 few hundred blocks, 2-8 unknowns, a few times a frame: numpy's per-call cost again.
 
+Each kernel's per-block work is one inlined function, called with the block's sizes as
+constants for the whole 8 x 8 blocks of the default (``FULL``: the compiler unrolls and
+vectorises their loops, half the time of the same loops over variable sizes) and as variables
+for the partial blocks along the edges and for other block sizes.
+
 The kernels compute what their docstrings say, per block: pixel sums in float32 (as the
 whole-frame passes did, in another order), the per-block algebra in float64. They are not
 Python loops. Compiled code is cached beside this module (or in ``NUMBA_CACHE_DIR``),
@@ -25,14 +30,18 @@ from numpy.typing import NDArray
 F32 = NDArray[np.float32]
 I32 = NDArray[np.int32]
 
+# The block side that the kernels compile with constant sizes (the loops unrolled and
+# vectorised): the default. Other sizes take the same code with the sizes as variables.
+FULL = 8
 
-@numba.njit(cache=True, nogil=True, fastmath=True)
-def _fetch(tile: F32, prev: F32, x: float, y: float) -> None:
-    """``prev`` sampled on the unit grid whose first pixel is at (x, y): bilinear, its edge
-    replicated beyond its border (as OpenCV 5's cv2.remap with INTER_LINEAR and
-    BORDER_REPLICATE and float maps). One sub-pixel offset serves the whole tile."""
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _fetch(tile: F32, prev: F32, x: float, y: float, th: int, tw: int) -> None:
+    """``prev`` sampled on the unit grid whose first pixel is at (x, y) into the first th x tw
+    of ``tile``: bilinear, its edge replicated beyond its border (as OpenCV 5's cv2.remap with
+    INTER_LINEAR and BORDER_REPLICATE and float maps). One sub-pixel offset serves the whole
+    tile."""
     h, w = prev.shape
-    th, tw = tile.shape
     fx = np.floor(x)
     fy = np.floor(y)
     ax = x - fx
@@ -64,7 +73,7 @@ def _fetch(tile: F32, prev: F32, x: float, y: float) -> None:
             )
 
 
-@numba.njit(cache=True, nogil=True, fastmath=True)
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _sad_at(cur: F32, prev: F32, x0: int, y0: int, ny: int, nx: int, u: int, v: int) -> float:
     """Mean |cur - prev displaced by the integer (u, v)| over a block's ny x nx real pixels."""
     h, w = prev.shape
@@ -82,7 +91,7 @@ def _sad_at(cur: F32, prev: F32, x0: int, y0: int, ny: int, nx: int, u: int, v: 
     return np.float64(total) / (ny * nx)
 
 
-@numba.njit(cache=True, nogil=True, fastmath=True)
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _best_candidate(
     cur: F32,
     prev: F32,
@@ -149,98 +158,148 @@ def refine_blocks(
     """
     h, w = prev.shape
     rows, cols = vec.shape[0], vec.shape[1]
-    t = n + 2
     sub = np.empty((rows, cols, 2), np.float32)
     centre_out = np.empty((rows, cols), np.float32)
     side = np.empty((4, rows, cols), np.float32)
-    zero = np.float32(0.0)
-    tile = np.empty((t, t), np.float32)
+    tile = np.empty((n + 2, n + 2), np.float32)
     warped = np.empty(cur.shape, np.float32)
+    lk = (steps, ridge, first_clip, later_clip)
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
-            count = ny * nx
-            sxx = np.float64(means[0, r, c])
-            sxy = np.float64(means[1, r, c])
-            syy = np.float64(means[2, r, c])
-            gxc = np.float64(means[3, r, c])
-            gyc = np.float64(means[4, r, c])
-            bu = int(vec[r, c, 0])
-            bv = int(vec[r, c, 1])
-            own = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv)
-            bu, bv, sad, _ = _best_candidate(
-                cur, prev, (x0, y0, nx, ny), (bu, bv, own), alternatives, r, c
-            )
-            start_u = float(bu)
-            start_v = float(bv)
-            su = start_u
-            sv = start_v
-            centre = sad
-            a11 = sxx + ridge
-            a22 = syy + ridge
-            det = max(a11 * a22 - sxy * sxy, 1e-12)
-            worse = False
-            for step in range(steps):
-                _fetch(tile, prev, x0 - 1 - su, y0 - 1 - sv)
-                worse = False
-                if step > 0:
-                    total = zero
-                    for i in range(ny):
-                        for j in range(nx):
-                            total += abs(cur[y0 + i, x0 + j] - tile[i + 1, j + 1])
-                    fetched = float(total) / count
-                    worse = fetched > sad
-                    if worse:  # back to the start, the step not taken
-                        su = start_u
-                        sv = start_v
-                        centre = sad
-                        continue
-                    centre = fetched
-                bx = by = zero
-                for i in range(ny):
-                    for j in range(nx):
-                        q = tile[i + 1, j + 1]
-                        bx += gx[y0 + i, x0 + j] * q
-                        by += gy[y0 + i, x0 + j] * q
-                ex = gxc - np.float64(bx) / count  # mean of gx * (cur - fetched)
-                ey = gyc - np.float64(by) / count
-                clip = first_clip if step == 0 else later_clip
-                du = -(a22 * ex - sxy * ey) / det
-                dv = -(a11 * ey - sxy * ex) / det
-                su += min(max(du, -clip), clip)
-                sv += min(max(dv, -clip), clip)
-            if steps == 0 or worse:
-                _fetch(tile, prev, x0 - 1 - su, y0 - 1 - sv)
+            if n == FULL and nx == FULL and ny == FULL:  # constant sizes: unrolled, vectorised
+                su, sv, centre = _refine_block(
+                    cur, prev, vec, alternatives, gx, gy, means, tile, warped, lk,
+                    (r, c, x0, y0), FULL, FULL, FULL,
+                )  # fmt: skip
+            else:
+                su, sv, centre = _refine_block(
+                    cur, prev, vec, alternatives, gx, gy, means, tile, warped, lk,
+                    (r, c, x0, y0), n, nx, ny,
+                )  # fmt: skip
             sub[r, c, 0] = su
             sub[r, c, 1] = sv
             centre_out[r, c] = centre
-            for i in range(n):
-                for j in range(n):
-                    warped[y0 + i, x0 + j] = tile[i + 1, j + 1]
     # The SADs one pixel around each block's last fetch: the fetch shifted by a pixel, so that
     # a block's rim borrows its neighbour's fetch (the same in a smooth field).
-    hp, wp = cur.shape
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
-            plus_u = minus_u = plus_v = minus_v = zero
-            for i in range(ny):
-                y = y0 + i
-                up = max(y - 1, 0)
-                down = min(y + 1, hp - 1)
-                for j in range(nx):
-                    x = x0 + j
-                    p = cur[y, x]
-                    plus_u += abs(p - warped[y, max(x - 1, 0)])
-                    minus_u += abs(p - warped[y, min(x + 1, wp - 1)])
-                    plus_v += abs(p - warped[up, x])
-                    minus_v += abs(p - warped[down, x])
-            count = nx * ny
-            side[0, r, c] = np.float64(plus_u) / count
-            side[1, r, c] = np.float64(minus_u) / count
-            side[2, r, c] = np.float64(plus_v) / count
-            side[3, r, c] = np.float64(minus_v) / count
+            if nx == FULL and ny == FULL:
+                around = _rim_sads(cur, warped, x0, y0, FULL, FULL)
+            else:
+                around = _rim_sads(cur, warped, x0, y0, nx, ny)
+            for k in range(4):
+                side[k, r, c] = around[k]
     return sub, centre_out, side
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _refine_block(
+    cur: F32,
+    prev: F32,
+    vec: I32,
+    alternatives: I32,
+    gx: F32,
+    gy: F32,
+    means: F32,
+    tile: F32,
+    warped: F32,
+    lk: tuple[int, float, float, float],
+    at: tuple[int, int, int, int],
+    n: int,
+    nx: int,
+    ny: int,
+) -> tuple[float, float, float]:
+    """``refine_blocks``'s steps 1 and 2 for the block at (row, col, x0, y0) of ``at``, of
+    ``nx`` x ``ny`` real pixels: its sub-pixel vector and the SAD of its last fetch, which
+    goes into ``warped`` (n x n). Inlined, with the sizes constant where they are."""
+    r, c, x0, y0 = at
+    steps, ridge, first_clip, later_clip = lk
+    t = n + 2
+    count = ny * nx
+    zero = np.float32(0.0)
+    sxx = np.float64(means[0, r, c])
+    sxy = np.float64(means[1, r, c])
+    syy = np.float64(means[2, r, c])
+    gxc = np.float64(means[3, r, c])
+    gyc = np.float64(means[4, r, c])
+    bu = int(vec[r, c, 0])
+    bv = int(vec[r, c, 1])
+    own = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv)
+    bu, bv, sad, _ = _best_candidate(cur, prev, (x0, y0, nx, ny), (bu, bv, own), alternatives, r, c)
+    start_u = float(bu)
+    start_v = float(bv)
+    su = start_u
+    sv = start_v
+    centre = sad
+    a11 = sxx + ridge
+    a22 = syy + ridge
+    det = max(a11 * a22 - sxy * sxy, 1e-12)
+    worse = False
+    for step in range(steps):
+        _fetch(tile, prev, x0 - 1 - su, y0 - 1 - sv, t, t)
+        worse = False
+        if step > 0:
+            total = zero
+            for i in range(ny):
+                for j in range(nx):
+                    total += abs(cur[y0 + i, x0 + j] - tile[i + 1, j + 1])
+            fetched = float(total) / count
+            worse = fetched > sad
+            if worse:  # back to the start, the step not taken
+                su = start_u
+                sv = start_v
+                centre = sad
+                continue
+            centre = fetched
+        bx = by = zero
+        for i in range(ny):
+            for j in range(nx):
+                q = tile[i + 1, j + 1]
+                bx += gx[y0 + i, x0 + j] * q
+                by += gy[y0 + i, x0 + j] * q
+        ex = gxc - np.float64(bx) / count  # mean of gx * (cur - fetched)
+        ey = gyc - np.float64(by) / count
+        clip = first_clip if step == 0 else later_clip
+        du = -(a22 * ex - sxy * ey) / det
+        dv = -(a11 * ey - sxy * ex) / det
+        su += min(max(du, -clip), clip)
+        sv += min(max(dv, -clip), clip)
+    if steps == 0 or worse:
+        _fetch(tile, prev, x0 - 1 - su, y0 - 1 - sv, t, t)
+    for i in range(n):
+        for j in range(n):
+            warped[y0 + i, x0 + j] = tile[i + 1, j + 1]
+    return su, sv, centre
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _rim_sads(
+    cur: F32, warped: F32, x0: int, y0: int, nx: int, ny: int
+) -> tuple[float, float, float, float]:
+    """Mean |cur - warped shifted a pixel| over the block's real pixels: +u, -u, +v, -v."""
+    hp, wp = cur.shape
+    zero = np.float32(0.0)
+    plus_u = minus_u = plus_v = minus_v = zero
+    for i in range(ny):
+        y = y0 + i
+        up = max(y - 1, 0)
+        down = min(y + 1, hp - 1)
+        for j in range(nx):
+            x = x0 + j
+            p = cur[y, x]
+            plus_u += abs(p - warped[y, max(x - 1, 0)])
+            minus_u += abs(p - warped[y, min(x + 1, wp - 1)])
+            plus_v += abs(p - warped[up, x])
+            minus_v += abs(p - warped[down, x])
+    count = nx * ny
+    return (
+        np.float64(plus_u) / count,
+        np.float64(minus_u) / count,
+        np.float64(plus_v) / count,
+        np.float64(minus_v) / count,
+    )
 
 
 @numba.njit(cache=True, nogil=True)
@@ -281,26 +340,14 @@ def search_blocks(
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
-            best = -1.0  # no SAD yet (a SAD is never negative; fastmath assumes no inf)
-            bi = bj = 0
-            for i in range(side):
-                for j in range(side):
-                    s = _sad_at(cur, prev, x0, y0, ny, nx, j - radius, i - radius)
-                    window[i, j] = s
-                    if best < 0.0 or s < best:
-                        best = s
-                        bi, bj = i, j
-            bu, bv = bj - radius, bi - radius
-            su, sv = float(bu), float(bv)
-            if 0 < bj < side - 1:
-                su += _parabola(window[bi, bj - 1], best, window[bi, bj + 1])
-            if 0 < bi < side - 1:
-                sv += _parabola(window[bi - 1, bj], best, window[bi + 1, bj])
-            bu, bv, best, won = _best_candidate(
-                cur, prev, (x0, y0, nx, ny), (bu, bv, best), alternatives, r, c
-            )
-            if won:  # a candidate brings no sub-pixel part of its own
-                su, sv = float(bu), float(bv)
+            if nx == FULL and ny == FULL:  # constant sizes: unrolled, vectorised
+                bu, bv, best, su, sv = _search_block(
+                    cur, prev, window, radius, alternatives, (r, c, x0, y0), FULL, FULL
+                )
+            else:
+                bu, bv, best, su, sv = _search_block(
+                    cur, prev, window, radius, alternatives, (r, c, x0, y0), nx, ny
+                )
             vec[r, c, 0] = bu
             vec[r, c, 1] = bv
             sad_out[r, c] = best
@@ -309,7 +356,46 @@ def search_blocks(
     return vec, sad_out, sub
 
 
-@numba.njit(cache=True, nogil=True, fastmath=True)
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _search_block(
+    cur: F32,
+    prev: F32,
+    window: NDArray[np.float64],
+    radius: int,
+    alternatives: I32,
+    at: tuple[int, int, int, int],
+    nx: int,
+    ny: int,
+) -> tuple[int, int, float, float, float]:
+    """``search_blocks`` for the block at (row, col, x0, y0) of ``at``, of ``nx`` x ``ny``
+    real pixels: its vector, SAD and sub-pixel vector. Inlined, with the sizes constant where
+    they are."""
+    r, c, x0, y0 = at
+    side = 2 * radius + 1
+    best = -1.0  # no SAD yet (a SAD is never negative; fastmath assumes no inf)
+    bi = bj = 0
+    for i in range(side):
+        for j in range(side):
+            s = _sad_at(cur, prev, x0, y0, ny, nx, j - radius, i - radius)
+            window[i, j] = s
+            if best < 0.0 or s < best:
+                best = s
+                bi, bj = i, j
+    bu, bv = bj - radius, bi - radius
+    su, sv = float(bu), float(bv)
+    if 0 < bj < side - 1:
+        su += _parabola(window[bi, bj - 1], best, window[bi, bj + 1])
+    if 0 < bi < side - 1:
+        sv += _parabola(window[bi - 1, bj], best, window[bi + 1, bj])
+    bu, bv, best, won = _best_candidate(
+        cur, prev, (x0, y0, nx, ny), (bu, bv, best), alternatives, r, c
+    )
+    if won:  # a candidate brings no sub-pixel part of its own
+        su, sv = float(bu), float(bv)
+    return bu, bv, best, su, sv
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _around(
     cur: F32, prev: F32, block: tuple[int, int, int, int], u: int, v: int
 ) -> tuple[float, float, float, float]:
@@ -345,47 +431,72 @@ def diamond_blocks(
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
-            bu = int(vec[r, c, 0])
-            bv = int(vec[r, c, 1])
-            own = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv)
-            bu, bv, sad, frozen = _best_candidate(
-                cur, prev, (x0, y0, nx, ny), (bu, bv, own), alternatives, r, c
-            )
-            settled = not frozen  # with no look at all, whether it kept its own vector
-            looked = False
-            pu = mu = pv = mv = 0.0
-            for step in range(steps):
-                if frozen and step == 0:
-                    settled = False
-                    continue
-                looked = True
-                pu, mu, pv, mv = _around(cur, prev, (x0, y0, nx, ny), bu, bv)
-                low = min(pu, mu, pv, mv)
-                settled = not low < sad
-                if settled:
-                    break
-                if pu == low:
-                    bu += 1
-                elif mu == low:
-                    bu -= 1
-                elif pv == low:
-                    bv += 1
-                else:
-                    bv -= 1
-                bu = min(max(bu, -limit), limit)
-                bv = min(max(bv, -limit), limit)
-                sad = low
-            if not (looked and settled):  # the last look moved it, or none was taken
-                pu, mu, pv, mv = _around(cur, prev, (x0, y0, nx, ny), bu, bv)
+            if nx == FULL and ny == FULL:  # constant sizes: unrolled, vectorised
+                bu, bv, sad, around, settled = _diamond_block(
+                    cur, prev, vec, alternatives, (steps, limit), (r, c, x0, y0), FULL, FULL
+                )
+            else:
+                bu, bv, sad, around, settled = _diamond_block(
+                    cur, prev, vec, alternatives, (steps, limit), (r, c, x0, y0), nx, ny
+                )
             out[r, c, 0] = bu
             out[r, c, 1] = bv
             sad_out[r, c] = sad
-            side[0, r, c] = pu
-            side[1, r, c] = mu
-            side[2, r, c] = pv
-            side[3, r, c] = mv
+            for k in range(4):
+                side[k, r, c] = around[k]
             settled_out[r, c] = settled
     return out, sad_out, side, settled_out
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _diamond_block(
+    cur: F32,
+    prev: F32,
+    vec: I32,
+    alternatives: I32,
+    moves: tuple[int, int],
+    at: tuple[int, int, int, int],
+    nx: int,
+    ny: int,
+) -> tuple[int, int, float, tuple[float, float, float, float], bool]:
+    """``diamond_blocks`` for the block at (row, col, x0, y0) of ``at``, of ``nx`` x ``ny``
+    real pixels, ``moves`` (steps, limit): its vector, SAD, the SADs around it and whether it
+    settled. Inlined, with the sizes constant where they are."""
+    r, c, x0, y0 = at
+    steps, limit = moves
+    bu = int(vec[r, c, 0])
+    bv = int(vec[r, c, 1])
+    own = _sad_at(cur, prev, x0, y0, ny, nx, bu, bv)
+    bu, bv, sad, frozen = _best_candidate(
+        cur, prev, (x0, y0, nx, ny), (bu, bv, own), alternatives, r, c
+    )
+    settled = not frozen  # with no look at all, whether it kept its own vector
+    looked = False
+    pu = mu = pv = mv = 0.0
+    for step in range(steps):
+        if frozen and step == 0:
+            settled = False
+            continue
+        looked = True
+        pu, mu, pv, mv = _around(cur, prev, (x0, y0, nx, ny), bu, bv)
+        low = min(pu, mu, pv, mv)
+        settled = not low < sad
+        if settled:
+            break
+        if pu == low:
+            bu += 1
+        elif mu == low:
+            bu -= 1
+        elif pv == low:
+            bv += 1
+        else:
+            bv -= 1
+        bu = min(max(bu, -limit), limit)
+        bv = min(max(bv, -limit), limit)
+        sad = low
+    if not (looked and settled):  # the last look moved it, or none was taken
+        pu, mu, pv, mv = _around(cur, prev, (x0, y0, nx, ny), bu, bv)
+    return bu, bv, sad, (pu, mu, pv, mv), settled
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
@@ -394,28 +505,36 @@ def block_tensor(cur: F32, gx: F32, gy: F32, n: int, h: int, w: int) -> F32:
     means of gx*gx, gx*gy, gy*gy, gx*cur and gy*cur: (5, rows, cols)."""
     rows, cols = -(-h // n), -(-w // n)
     out = np.empty((5, rows, cols), np.float32)
-    zero = np.float32(0.0)
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
-            sxx = sxy = syy = gxc = gyc = zero
-            for i in range(ny):
-                for j in range(nx):
-                    a = gx[y0 + i, x0 + j]
-                    b = gy[y0 + i, x0 + j]
-                    p = cur[y0 + i, x0 + j]
-                    sxx += a * a
-                    sxy += a * b
-                    syy += b * b
-                    gxc += a * p
-                    gyc += b * p
+            if nx == FULL and ny == FULL:  # constant sizes: unrolled, vectorised
+                sums = _tensor_sums(cur, gx, gy, x0, y0, FULL, FULL)
+            else:
+                sums = _tensor_sums(cur, gx, gy, x0, y0, nx, ny)
             count = nx * ny
-            out[0, r, c] = np.float64(sxx) / count
-            out[1, r, c] = np.float64(sxy) / count
-            out[2, r, c] = np.float64(syy) / count
-            out[3, r, c] = np.float64(gxc) / count
-            out[4, r, c] = np.float64(gyc) / count
+            for k in range(5):
+                out[k, r, c] = np.float64(sums[k]) / count
     return out
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _tensor_sums(
+    cur: F32, gx: F32, gy: F32, x0: int, y0: int, nx: int, ny: int
+) -> tuple[np.float32, np.float32, np.float32, np.float32, np.float32]:
+    """Sums of gx*gx, gx*gy, gy*gy, gx*cur and gy*cur over a block's real pixels (float32)."""
+    sxx = sxy = syy = gxc = gyc = np.float32(0.0)
+    for i in range(ny):
+        for j in range(nx):
+            a = gx[y0 + i, x0 + j]
+            b = gy[y0 + i, x0 + j]
+            p = cur[y0 + i, x0 + j]
+            sxx += a * a
+            sxy += a * b
+            syy += b * b
+            gxc += a * p
+            gyc += b * p
+    return sxx, sxy, syy, gxc, gyc
 
 
 # --- the ego-motion fit: residuals and iteratively reweighted least squares -------------------
@@ -533,6 +652,42 @@ def _map_point(h: NDArray[np.float64], x: float, y: float) -> tuple[float, float
     if not abs(den) > 1e-9:
         den = 1e-9
     return (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
+
+
+@numba.njit(cache=True, nogil=True)
+def model_flow(
+    h: NDArray[np.float64], xs: NDArray[np.float64], ys: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The flow (x - h(x), y - h(y)) the model ``h`` predicts at the points (``xs``, ``ys``:
+    1-D, as long), in numpy's order of operations (the same values as its whole-array
+    expression, without its per-call cost on a few points)."""
+    u = np.empty(xs.size, np.float64)
+    v = np.empty(xs.size, np.float64)
+    for i in range(xs.size):
+        x = xs[i]
+        y = ys[i]
+        den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+        u[i] = x - (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den
+        v[i] = y - (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
+    return u, v
+
+
+@numba.njit(cache=True, nogil=True)
+def model_flow_grid(
+    h: NDArray[np.float64], xs: NDArray[np.float64], ys: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``model_flow`` on the grid of every x of ``xs`` (cols) with every y of ``ys`` (rows):
+    (rows, cols) each."""
+    u = np.empty((ys.size, xs.size), np.float64)
+    v = np.empty((ys.size, xs.size), np.float64)
+    for r in range(ys.size):
+        y = ys[r]
+        for c in range(xs.size):
+            x = xs[c]
+            den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+            u[r, c] = x - (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den
+            v[r, c] = y - (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
+    return u, v
 
 
 @numba.njit(cache=True, nogil=True)
@@ -674,8 +829,55 @@ def warm_up() -> None:
             edges, edges[:, 0] > 0,
         )  # fmt: skip
     model_residuals(np.eye(3).reshape(1, 3, 3), pts, pts, pts, pts)
+    model_flow(np.eye(3), pts, pts)
+    model_flow_grid(np.eye(3), pts, pts)
+    field = np.zeros((5, 5), np.float32)
+    offsets = np.zeros(2, np.int64)
+    ring_ratio(field, field > 0, offsets, offsets, 0, 1.0)
     spots = np.zeros((9, 9), np.uint8)
     grow_spot(spots, spots, spots, 4, 4, 1.0, 3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
+    seeds = np.array([[0, 4, 4]], np.int64)
+    spot_params = (3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
+    grow_seeds((spots, spots), (spots, spots), seeds, np.ones(1), 1, spot_params)
+
+
+# --- the change around a block --------------------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def ring_ratio(
+    pad: F32,
+    where: NDArray[np.bool_],
+    dr: NDArray[np.int64],
+    dc: NDArray[np.int64],
+    reach: int,
+    floor: float,
+) -> F32:
+    """At the blocks ``where`` (rows, cols), the block's value of ``pad`` (the per-block field
+    padded by ``reach`` on every side) over the median of its ring (the offsets ``dr``,
+    ``dc``), never below ``floor``; 0 elsewhere. In float32 as numpy's ``np.median`` and
+    ``np.maximum`` give it (the mean of the two middle values in float32), to the bit."""
+    rows, cols = where.shape
+    out = np.zeros((rows, cols), np.float32)
+    k = dr.size
+    half = k // 2
+    ring = np.empty(k, np.float32)
+    low = np.float32(floor)
+    two = np.float32(2.0)
+    for r in range(rows):
+        for c in range(cols):
+            if not where[r, c]:
+                continue
+            for i in range(k):  # an insertion sort: a ring is a handful of values
+                value = pad[r + reach + dr[i], c + reach + dc[i]]
+                j = i
+                while j > 0 and ring[j - 1] > value:
+                    ring[j] = ring[j - 1]
+                    j -= 1
+                ring[j] = value
+            mid = (ring[half - 1] + ring[half]) / two if k % 2 == 0 else ring[half]
+            out[r, c] = pad[r + reach, c + reach] / max(mid, low)
+    return out
 
 
 # --- the appearance cue: one seed grown into its spot ------------------------------------------
@@ -832,3 +1034,52 @@ def grow_spot(
     lam = 0.5 * (sxx + syy) + np.sqrt(max(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
     span = np.sqrt(12.0 * lam) + 1.0
     return (True, wx0 + x0, wy0 + y0, bw, bh, wx0 + cx, wy0 + cy, area, span, contrast)
+
+
+@numba.njit(cache=True, nogil=True)
+def grow_seeds(
+    lines: tuple[NDArray[np.uint8], NDArray[np.uint8]],
+    uprights: tuple[NDArray[np.uint8], NDArray[np.uint8]],
+    seeds: NDArray[np.int64],
+    floors: NDArray[np.float64],
+    most: int,
+    params: tuple[int, float, float, float, float, int, float, int, float],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """``grow_spot`` for each seed (k, 3: which top-hat, 0 dark or 1 bright, x, y) in order,
+    at its floor, skipping the seeds inside a spot already found, until ``most`` spots are
+    found. ``lines`` and ``uprights`` are the dark and bright top-hats by the horizontal and
+    the vertical line; ``params`` the rest of ``grow_spot``'s arguments (reach, max_aspect,
+    min_upright, min_contrast, max_ring, ring_px, ring_quantile, pad_px, size_fraction).
+
+    Returns, per spot found, its seed's index, its box (x, y, w, h) and its (centre x,
+    centre y, area, span, contrast)."""
+    reach, max_aspect, min_upright, min_contrast, max_ring, ring_px, quantile, pad, part = params
+    index = np.empty(most, np.int64)
+    boxes = np.empty((most, 4), np.int64)
+    measures = np.empty((most, 5), np.float64)
+    found = 0
+    for k in range(seeds.shape[0]):
+        if found >= most:
+            break
+        which, x, y = seeds[k, 0], seeds[k, 1], seeds[k, 2]
+        inside = False
+        for f in range(found):  # another maximum of a spot already found
+            bx, by, bw, bh = boxes[f, 0], boxes[f, 1], boxes[f, 2], boxes[f, 3]
+            if bx <= x < bx + bw and by <= y < by + bh:
+                inside = True
+                break
+        if inside:
+            continue
+        other = lines[1] if which == 0 else lines[0]
+        spot, bx, by, bw, bh, cx, cy, area, span, contrast = grow_spot(
+            lines[which], uprights[which], other, x, y, floors[k], reach, max_aspect,
+            min_upright, min_contrast, max_ring, ring_px, quantile, pad, part,
+        )  # fmt: skip
+        if not spot:
+            continue
+        index[found] = k
+        boxes[found, 0], boxes[found, 1], boxes[found, 2], boxes[found, 3] = bx, by, bw, bh
+        measures[found, 0], measures[found, 1], measures[found, 2] = cx, cy, area
+        measures[found, 3], measures[found, 4] = span, contrast
+        found += 1
+    return index[:found], boxes[:found], measures[:found]

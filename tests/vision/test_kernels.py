@@ -11,7 +11,8 @@ from service.config import AppearanceConfig, EgoMotionConfig, FlowConfig
 from service.vision import kernels
 from service.vision.appearance import find_candidates
 from service.vision.blockflow import block_flow
-from service.vision.egomotion import fit_egomotion
+from service.vision.detect import Change, change_ratio
+from service.vision.egomotion import fit_egomotion, predict
 
 F32 = NDArray[np.float32]
 I32 = NDArray[np.int32]
@@ -143,7 +144,7 @@ def test_fetch_is_bilinear_with_the_edge_replicated() -> None:
 
     for x, y in ((10.3, 7.6), (-3.25, 12.5), (44.9, 35.2)):
         tile = np.empty((10, 10), np.float32)
-        kernels._fetch(tile, prev.astype(np.float32), x, y)
+        kernels._fetch(tile, prev.astype(np.float32), x, y, 10, 10)
         ref = np.array([[at(x + j, y + i) for j in range(10)] for i in range(10)])
         assert np.abs(tile - ref).max() < 1e-3
 
@@ -174,20 +175,54 @@ def test_refine_recovers_a_subpixel_shift_and_never_ends_above_the_winner() -> N
             assert centre[r, c] <= _sad(cur, prev, (r, c, n), 0, 0) + 1e-4
 
 
+def test_refine_on_partial_blocks_matches_whole_ones() -> None:
+    """On a size that is no multiple of the block, the partial blocks along the edges (the
+    kernels' code with variable sizes) refine as the whole ones (constant sizes) do: the
+    shift recovered, no SAD above the integer winner's."""
+    n = 8
+    scene = _image(80, 80, seed=8)
+    shift = np.array([[1.0, 0.0, 0.3], [0.0, 1.0, -0.4]], np.float32)
+    moved = cv2.warpAffine(scene, shift, (80, 80), flags=cv2.INTER_CUBIC)
+    prev = np.ascontiguousarray(scene[8:70, 8:69])  # 62 x 61: the last row and column partial
+    cur = _padded(np.ascontiguousarray(moved[8:70, 8:69]), n)
+    gx = np.asarray(cv2.Sobel(cur, cv2.CV_32F, 1, 0, ksize=3, scale=0.125), np.float32)
+    gy = np.asarray(cv2.Sobel(cur, cv2.CV_32F, 0, 1, ksize=3, scale=0.125), np.float32)
+    means = kernels.block_tensor(cur, gx, gy, n, 62, 61)
+    start = np.zeros((8, 8, 2), np.int32)
+    none = np.zeros((0, 8, 8, 2), np.int32)
+    sub, centre, _ = kernels.refine_blocks(
+        cur, prev, start, none, gx, gy, means, n, 2, 0.05, 1.5, 0.5
+    )
+    err = np.hypot(sub[..., 0] - 0.3, sub[..., 1] + 0.4)
+    partial = np.concatenate([err[1:-1, -1], err[-1, 1:-1]])  # away from the image's corners
+    assert float(np.median(err[1:-1, 1:-1])) < 0.05
+    # Fewer pixels (5 and 6 wide), more border: a looser fit, but the same shift.
+    assert float(np.median(partial)) < 0.15
+    assert float(partial.max()) < 0.25
+    for r in range(8):
+        for c in range(8):
+            assert centre[r, c] <= _sad(cur[:62, :61], prev, (r, c, n), 0, 0) + 1e-4
+
+
 def test_block_tensor_is_the_block_mean_of_the_products() -> None:
-    """The tensor's five means over a partial block's real pixels are numpy's."""
+    """The tensor's five means over each block's real pixels are numpy's: the whole 8 x 8
+    blocks (compiled with constant sizes) and the partial ones along the edges (4 x 3 real
+    pixels in the corner)."""
     n = 8
     image = _image(20, 27, seed=9)
     gx = _image(20, 27, seed=10)
     gy = _image(20, 27, seed=11)
     pad = lambda a: _padded(a, n)  # noqa: E731 - three uses in one expression
     means = kernels.block_tensor(pad(image), pad(gx), pad(gy), n, 20, 27)
-    ys, xs = np.s_[16:20], np.s_[24:27]  # the corner block: 4 x 3 real pixels
+    assert means.shape == (5, 3, 4)
     expect = [gx * gx, gx * gy, gy * gy, gx * image, gy * image]
-    for k, product in enumerate(expect):
-        assert means[k, 2, 3] == pytest.approx(
-            float(product[ys, xs].astype(np.float64).mean()), rel=1e-4
-        )
+    for r in range(3):
+        for c in range(4):
+            ys, xs = np.s_[r * n : r * n + n], np.s_[c * n : c * n + n]
+            for k, product in enumerate(expect):
+                assert means[k, r, c] == pytest.approx(
+                    float(product[ys, xs].astype(np.float64).mean()), rel=1e-4
+                )
 
 
 def test_warm_up_compiles_what_the_pipeline_calls() -> None:
@@ -201,8 +236,12 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "diamond_blocks",
         "refine_blocks",
         "grow_spot",
+        "grow_seeds",
         "fit_model",
         "model_residuals",
+        "model_flow",
+        "model_flow_grid",
+        "ring_ratio",
     )
     compiled = {name: len(getattr(kernels, name).signatures) for name in names}
     prev, cur = _image(60, 84, seed=12), _image(60, 84, seed=13)
@@ -216,6 +255,10 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
     weight = np.ones_like(u)
     prior = np.eye(3)
     assert fit_egomotion(u, u, weight, xs, ys, EgoMotionConfig(), norm_px=200.0, prior=prior).valid
+    grid = predict(prior, xs[None, :], ys[:, None])  # the grid, and points
+    assert predict(prior, xs, xs)[0].shape == xs.shape
+    peak = np.abs(grid[0] + 1.0).astype(np.float32)
+    assert change_ratio(Change(peak, peak), above=0.5).shape == peak.shape
     after = {name: len(getattr(kernels, name).signatures) for name in compiled}
     assert after == compiled
 
@@ -437,3 +480,26 @@ def test_fit_model_gives_outlying_edges_no_pull() -> None:
     np.testing.assert_allclose(h, _HOMOGRAPHY, atol=1e-9)
     assert (np.abs(eres[:10]) > 0.2).all()
     np.testing.assert_allclose(eres[10:], 0.0, atol=1e-9)
+
+
+def test_grow_seeds_skips_seeds_inside_a_spot_found_and_stops_at_most() -> None:
+    """Seeds in order: a second maximum inside a spot already found is not grown again, a
+    seed that is no spot (on plain background) gives nothing, and no more than ``most``
+    spots come back, each as grow_spot measures it."""
+    response = np.zeros((60, 90), np.uint8)
+    for x0 in (10, 40, 70):
+        response[28:32, x0 : x0 + 4] = 80
+    other = np.zeros_like(response)
+    params = (13, 3.0, 0.3, 6.0, 0.3, 3, 0.75, 2, 0.3)
+    seeds = np.array(
+        [[1, 11, 29], [1, 12, 30], [1, 50, 10], [1, 41, 29], [1, 71, 29]], np.int64
+    )  # two in the first spot, one on plain background, one in each other spot
+    floors = np.full(len(seeds), 6.0)
+    index, boxes, measures = kernels.grow_seeds(
+        (other, response), (other, response), seeds, floors, 2, params
+    )
+    assert index.tolist() == [0, 3]  # the second seed is inside the first spot; the third no spot
+    assert boxes.tolist() == [[10, 28, 4, 4], [40, 28, 4, 4]]
+    alone = kernels.grow_spot(response, response, other, 41, 29, 6.0, *params)
+    assert alone[0]
+    assert tuple(measures[1]) == pytest.approx(alone[5:])
