@@ -278,39 +278,7 @@ def _local(m: F64, pts: F64) -> tuple[F64, F64]:
     """At each point, how ``m`` changes the background there from frame to frame: the log of
     its size (its Jacobian's determinant, square-rooted) and its turn, degrees (the rotation
     part of the Jacobian)."""
-    p0 = _apply(m, pts)
-    px, py = _apply(m, pts + np.array([1.0, 0.0])), _apply(m, pts + np.array([0.0, 1.0]))
-    a, b = px - p0, py - p0  # the Jacobian's columns
-    det = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
-    turn = np.degrees(np.arctan2(a[:, 1] - b[:, 0], a[:, 0] + b[:, 1]))
-    return np.asarray(0.5 * np.log(np.maximum(det, 1e-9)), np.float64), turn
-
-
-def _growth(t: F64, v: F64, n: F64) -> tuple[F64, F64]:
-    """Per row, the least-squares slope (1/frame) of ``v`` over ``t`` and its t-statistic, over
-    the first ``n`` entries of the row (the rest is padding, zero in both); 0, 0 for rows of
-    fewer than four."""
-    ok = n >= 4
-    m = np.where(ok, n, 1.0)
-    mask = np.arange(t.shape[1])[None, :] < n[:, None]
-    tc = np.where(mask, t - ((t * mask).sum(1) / m)[:, None], 0.0)
-    vc = np.where(mask, v - ((v * mask).sum(1) / m)[:, None], 0.0)
-    den = (tc * tc).sum(1)
-    ok &= den > 0
-    den = np.where(ok, den, 1.0)
-    slope = (tc * vc).sum(1) / den
-    resid = vc - slope[:, None] * tc
-    se = np.sqrt(np.maximum((resid * resid).sum(1), 1e-12) / np.maximum(n - 2, 1) / den)
-    return np.where(ok, slope, 0.0), np.where(ok, slope / se, 0.0)
-
-
-def _recent_half(t: F64, v: F64, n: F64) -> tuple[F64, F64, F64]:
-    """Per row, the most recent half (rounded down) of the first ``n`` entries, moved to the
-    front (the rest is padding), and how many that is."""
-    half = np.floor(n / 2)
-    cols = np.arange(t.shape[1])[None, :]
-    idx = np.minimum((n - half)[:, None] + cols, t.shape[1] - 1).astype(np.intp)
-    return np.take_along_axis(t, idx, axis=1), np.take_along_axis(v, idx, axis=1), half
+    return kernels.local_change(np.ascontiguousarray(m, np.float64), np.ascontiguousarray(pts))
 
 
 def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> list[bool]:
@@ -322,19 +290,16 @@ def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> lis
     over the recent half of the samples. All of them at once."""
     if not ws:
         return []
-    n = np.array([len(w.samples) for w in ws], np.float64)
+    n = np.array([len(w.samples) for w in ws], np.int64)
     width = int(n.max())
     rows = np.zeros((len(ws), width, 3))
     for i, w in enumerate(ws):
         rows[i, : len(w.samples)] = w.samples
-    frame, log_span, background = rows[..., 0], rows[..., 1], rows[..., 2]
+    frame, log_span, background = (np.ascontiguousarray(rows[..., k]) for k in range(3))
     against_ego = log_span - background
-    # Both fits at once (row by row: the same as one at a time).
-    k = len(ws)
-    slopes, tstats = _growth(
-        np.concatenate([frame, frame]), np.concatenate([log_span, against_ego]), np.tile(n, 2)
-    )
-    s_img, s_ego, t_img, t_ego = slopes[:k], slopes[k:], tstats[:k], tstats[k:]
+    first = np.zeros_like(n)
+    s_img, t_img = kernels.line_fits(frame, log_span, first, n)
+    s_ego, t_ego = kernels.line_fits(frame, against_ego, first, n)
     ego_slower = (s_ego < s_img) | ((s_ego == s_img) & (t_ego < t_img))
     slope = np.where(ego_slower, s_ego, s_img)
     tstat = np.where(ego_slower, t_ego, t_img)
@@ -342,8 +307,9 @@ def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> lis
     # Looming goes on: the recent half of the samples grows too, by _RECENT_GROWTH of the
     # rate at least. A size that stepped up once (a far spot on the horizon merging with its
     # neighbour) and holds fits a rising line as well, until the step leaves the window.
-    judged = np.where(ego_slower[:, None], against_ego, log_span)
-    recent, _ = _growth(*_recent_half(frame, judged, n))
+    judged = np.ascontiguousarray(np.where(ego_slower[:, None], against_ego, log_span))
+    half = n // 2
+    recent, _ = kernels.line_fits(frame, judged, n - half, half)
     looms &= recent * fps >= _RECENT_GROWTH * cfg.min_growth_per_s
     out = []
     for w, loom in zip(ws, looms.tolist(), strict=True):

@@ -81,27 +81,17 @@ def predict(matrix: F64, xs: NDArray[np.floating], ys: NDArray[np.floating]) -> 
 
 
 def _hypotheses(nx: F64, ny: F64, npx: F64, npy: F64, prior: F64 | None) -> F64:
-    """(k, 3, 3) candidate models: the prior, the median translation, three-block affines."""
+    """(k, 3, 3) candidate models: the prior, the median translation, three-block affines
+    (those of the fixed samples that are not near-collinear)."""
     out = [IDENTITY.copy()]
     if prior is not None:
         out.append(prior)
     shift = IDENTITY.copy()
     shift[0, 2], shift[1, 2] = median(npx - nx), median(npy - ny)  # the median translation
     out.append(shift)
-    picks = _picks(len(nx))
-    m = np.stack([nx[picks], ny[picks], np.ones_like(nx[picks])], axis=-1)  # (k, 3, 3)
-    det = np.linalg.det(m)
-    # A near-collinear sample fixes nothing: drop it (the affine would be wild).
-    ok = np.abs(det) > 1e-4
-    if ok.any():
-        rhs = np.stack([npx[picks[ok]], npy[picks[ok]]], axis=-1)  # (k, 3, 2)
-        sol = np.linalg.solve(m[ok], rhs)  # (k, 3, 2): columns are the x and y rows of A
-        aff = np.zeros((int(ok.sum()), 3, 3))
-        aff[:, 0, :] = sol[:, :, 0]
-        aff[:, 1, :] = sol[:, :, 1]
-        aff[:, 2, 2] = 1.0
-        return np.concatenate([np.stack(out), aff])
-    return np.stack(out)
+    c = np.ascontiguousarray
+    affines = kernels.three_point_affines(c(nx), c(ny), c(npx), c(npy), _picks(len(nx)), 1e-4)
+    return np.concatenate([np.stack(out), affines])
 
 
 def _spread_score(agree: NDArray[np.bool_], flat: NDArray[np.intp], grid: tuple[int, int]) -> F64:

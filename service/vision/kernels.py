@@ -655,6 +655,63 @@ def _map_point(h: NDArray[np.float64], x: float, y: float) -> tuple[float, float
 
 
 @numba.njit(cache=True, nogil=True)
+def three_point_affines(
+    nx: NDArray[np.float64],
+    ny: NDArray[np.float64],
+    npx: NDArray[np.float64],
+    npy: NDArray[np.float64],
+    picks: NDArray[np.intp],
+    min_det: float,
+) -> NDArray[np.float64]:
+    """(k, 3, 3): per row of ``picks`` (three block indices), the affine map of the three
+    blocks (``nx``, ``ny``) onto where they were (``npx``, ``npy``), for the samples whose
+    matrix of rows (x, y, 1) has a determinant above ``min_det`` in magnitude (a near-
+    collinear sample fixes nothing), in order. Gaussian elimination with partial pivoting,
+    as LAPACK's solver."""
+    out = np.zeros((picks.shape[0], 3, 3), np.float64)
+    a = np.empty((3, 3), np.float64)
+    b = np.empty((3, 2), np.float64)
+    k = 0
+    for s in range(picks.shape[0]):
+        for i in range(3):
+            j = picks[s, i]
+            a[i, 0], a[i, 1], a[i, 2] = nx[j], ny[j], 1.0
+            b[i, 0], b[i, 1] = npx[j], npy[j]
+        det = 1.0
+        for col in range(3):
+            pivot = col
+            for i in range(col + 1, 3):
+                if abs(a[i, col]) > abs(a[pivot, col]):
+                    pivot = i
+            if pivot != col:
+                det = -det
+                for q in range(3):
+                    a[col, q], a[pivot, q] = a[pivot, q], a[col, q]
+                for q in range(2):
+                    b[col, q], b[pivot, q] = b[pivot, q], b[col, q]
+            det *= a[col, col]
+            if a[col, col] == 0.0:
+                break
+            for i in range(col + 1, 3):
+                f = a[i, col] / a[col, col]
+                for q in range(col, 3):
+                    a[i, q] -= f * a[col, q]
+                for q in range(2):
+                    b[i, q] -= f * b[col, q]
+        if not abs(det) > min_det:
+            continue
+        for q in range(2):  # back substitution: the x row, then the y row of the affine
+            for i in range(2, -1, -1):
+                total = b[i, q]
+                for j in range(i + 1, 3):
+                    total -= a[i, j] * out[k, q, j]
+                out[k, q, i] = total / a[i, i]
+        out[k, 2, 2] = 1.0
+        k += 1
+    return out[:k]
+
+
+@numba.njit(cache=True, nogil=True)
 def model_flow(
     h: NDArray[np.float64], xs: NDArray[np.float64], ys: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -670,6 +727,40 @@ def model_flow(
         u[i] = x - (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den
         v[i] = y - (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
     return u, v
+
+
+@numba.njit(cache=True, nogil=True)
+def local_change(
+    h: NDArray[np.float64], pts: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """At each point (n, 2), how the map ``h`` changes the image there: the log of its
+    Jacobian's determinant, square-rooted (the log of the change of size), and the turn of
+    the Jacobian, degrees; the Jacobian from the map's images of the point and of the points a
+    pixel to its right and below it (as ``model_flow`` maps them)."""
+    n = pts.shape[0]
+    log_size = np.empty(n, np.float64)
+    turn = np.empty(n, np.float64)
+    for i in range(n):
+        x, y = pts[i, 0], pts[i, 1]
+        x0, y0 = _flow_mapped(h, x, y)
+        x1, y1 = _flow_mapped(h, x + 1.0, y)
+        x2, y2 = _flow_mapped(h, x, y + 1.0)
+        ax, ay = x1 - x0, y1 - y0
+        bx, by = x2 - x0, y2 - y0
+        det = abs(ax * by - ay * bx)
+        log_size[i] = 0.5 * np.log(max(det, 1e-9))
+        turn[i] = np.degrees(np.arctan2(ay - bx, ax + by))
+    return log_size, turn
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _flow_mapped(h: NDArray[np.float64], x: float, y: float) -> tuple[float, float]:
+    """Where ``h`` maps (x, y), as x minus the flow ``model_flow`` gives there."""
+    den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+    return (
+        x - (x - (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den),
+        y - (y - (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den),
+    )
 
 
 @numba.njit(cache=True, nogil=True)
@@ -830,7 +921,11 @@ def warm_up() -> None:
         )  # fmt: skip
     model_residuals(np.eye(3).reshape(1, 3, 3), pts, pts, pts, pts)
     model_flow(np.eye(3), pts, pts)
+    three_point_affines(pts, pts, pts, pts, np.zeros((2, 3), np.intp), 1e-4)
+    rows = np.zeros((2, 5), np.float64)
+    line_fits(rows, rows, np.zeros(2, np.int64), np.full(2, 5, np.int64))
     model_flow_grid(np.eye(3), pts, pts)
+    local_change(np.eye(3), np.zeros((2, 2), np.float64))
     field = np.zeros((5, 5), np.float32)
     offsets = np.zeros(2, np.int64)
     ring_ratio(field, field > 0, offsets, offsets, 0, 1.0)
@@ -839,6 +934,50 @@ def warm_up() -> None:
     seeds = np.array([[0, 4, 4]], np.int64)
     spot_params = (3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
     grow_seeds((spots, spots), (spots, spots), seeds, np.ones(1), 1, spot_params)
+
+
+# --- the appearance cue: how a watched spot's size grows ------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def line_fits(
+    t: NDArray[np.float64],
+    v: NDArray[np.float64],
+    start: NDArray[np.int64],
+    count: NDArray[np.int64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per row of ``t`` and ``v`` (k, width), the least-squares slope of v over t and its
+    t-statistic, over the ``count`` entries from ``start``; 0, 0 for fewer than four entries
+    or no spread in t."""
+    k = t.shape[0]
+    slope = np.zeros(k, np.float64)
+    tstat = np.zeros(k, np.float64)
+    for r in range(k):
+        n = count[r]
+        if n < 4:
+            continue
+        a = start[r]
+        mt = mv = 0.0
+        for i in range(a, a + n):
+            mt += t[r, i]
+            mv += v[r, i]
+        mt /= n
+        mv /= n
+        stt = stv = 0.0
+        for i in range(a, a + n):
+            stt += (t[r, i] - mt) * (t[r, i] - mt)
+            stv += (t[r, i] - mt) * (v[r, i] - mv)
+        if not stt > 0.0:
+            continue
+        b = stv / stt
+        sse = 0.0
+        for i in range(a, a + n):
+            e = (v[r, i] - mv) - b * (t[r, i] - mt)
+            sse += e * e
+        se = np.sqrt(max(sse, 1e-12) / max(n - 2, 1) / stt)
+        slope[r] = b
+        tstat[r] = b / se
+    return slope, tstat
 
 
 # --- the change around a block --------------------------------------------------------------
