@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.config import FlowConfig
+from service.vision import kernels
 from service.vision.kernels import block_tensor, diamond_blocks, refine_blocks, search_blocks
 from service.vision.numeric import median
 
@@ -125,32 +126,17 @@ class _Level:
         return np.ascontiguousarray(np.stack(fields), np.int32)
 
 
-def _clamp(vec: NDArray[np.generic], limit: int) -> I32:
-    return np.asarray(np.minimum(np.maximum(vec, -limit), limit), dtype=np.int32)
-
-
-def _chebyshev(a: I32, b: I32) -> I32:
-    """Per block, max(|du|, |dv|) between two (rows, cols, 2) fields."""
-    return np.asarray(
-        np.maximum(np.abs(a[..., 0] - b[..., 0]), np.abs(a[..., 1] - b[..., 1])), np.int32
-    )
-
-
-def _resample_grid(field: F32, rows: int, cols: int) -> F32:
-    """Nearest-block resampling of a (r, c, 2) per-block field onto a rows x cols grid (the
-    parent of block r on the next coarser level is block r // 2)."""
-    if field.shape[:2] == (rows, cols):
-        return field
-    r_idx = np.minimum((np.arange(rows) * field.shape[0]) // rows, field.shape[0] - 1)
-    c_idx = np.minimum((np.arange(cols) * field.shape[1]) // cols, field.shape[1] - 1)
-    return _f32(field[r_idx[:, None], c_idx[None, :]])
+def _grid_vectors(field: F32, rows: int, cols: int, factor: float, limit: int) -> I32:
+    """A per-block field on a rows x cols grid (the nearest block: the parent of block r on
+    the next coarser level is block r // 2), times ``factor``, rounded and clamped to
+    +-``limit``: the integer vectors a level starts from."""
+    return kernels.grid_vectors(np.ascontiguousarray(field, np.float32), rows, cols, factor, limit)
 
 
 def _beyond(field: I32, centre: I32, reach: int, otherwise: I32) -> I32:
     """``field`` where it lies more than ``reach`` pixels (Chebyshev) from ``centre``, else
     ``otherwise``: candidates that a search around ``centre`` covers cost nothing then."""
-    far = _chebyshev(field, centre) > reach
-    return np.asarray(np.where(far[..., None], field, otherwise), np.int32)
+    return kernels.beyond(field, centre, reach, otherwise)
 
 
 def _median_vector(vec: I32) -> I32:
@@ -172,17 +158,7 @@ def _odd_neighbour(vec: I32) -> I32:
     block's own vector, or differ by a pixel that the refinement looks at anyway, and cost
     nothing to skip; at a motion boundary the odd one out is the one worth trying.
     """
-    rows, cols = vec.shape[:2]
-    padded = np.asarray(cv2.copyMakeBorder(vec, 1, 1, 1, 1, cv2.BORDER_REPLICATE), np.int32)
-    best = vec.copy()
-    best_d = np.ones((rows, cols), np.int32)
-    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        nb = padded[1 + dy : 1 + dy + rows, 1 + dx : 1 + dx + cols]
-        d = _chebyshev(nb, vec)
-        more = d > best_d
-        np.copyto(best_d, d, where=more)
-        np.copyto(best, nb, where=more[..., None])
-    return best
+    return kernels.odd_neighbour(vec)
 
 
 def _fit_offset(minus: F32, centre: F32, plus: F32, method: str) -> F32:
@@ -207,9 +183,12 @@ def _distinct(vec: I32, fields: list[I32]) -> list[I32]:
 
 
 def _subpixel_from_diamond(
-    vec: I32, sad: F32, side: list[F32], settled: NDArray[np.bool_], method: str
+    vec: I32, sad: F32, side: F32, settled: NDArray[np.bool_], method: str
 ) -> F32:
-    """Integer vectors plus the fitted offset of the SAD minimum where the diamond surrounds it."""
+    """Integer vectors plus the fitted offset of the SAD minimum where the diamond surrounds it
+    (``side``: the SADs around, (4, rows, cols) as +u, -u, +v, -v)."""
+    if method == "parabola":
+        return kernels.parabola_subpixel(vec, sad, side, settled)
     sub = vec.astype(np.float32)
     plus_u, minus_u, plus_v, minus_v = side
     sub[..., 0] += np.where(settled, _fit_offset(minus_u, sad, plus_u, method), 0.0)
@@ -293,7 +272,7 @@ def edge_normals(flow: BlockFlow, cfg: FlowConfig, below: float) -> EdgeNormals:
     weight = (
         _texture_weight(lam_max, cfg)
         * _real_fraction(flow.shape, n)
-        * _inside_weight(_match_inside(flow.shape, n, u, v))
+        * _inside_weight(flow.shape, n, u, v)
     )
     edge = (
         (flow.weight < below)
@@ -347,24 +326,17 @@ def _real_fraction(shape: tuple[int, int], n: int) -> F32:
     return frac
 
 
-def _match_inside(shape: tuple[int, int], n: int, u: F32, v: F32) -> F32:
-    """Fraction of each block's real pixels whose match in the previous frame is inside it.
+def _inside_weight(shape: tuple[int, int], n: int, u: F32, v: F32) -> F32:
+    """Each block's weight by the fraction f of its real pixels whose match in the previous
+    frame is inside it: 2 f - 1 within [0, 1], full for a match wholly inside, none once half
+    of it is not.
 
     Whatever a vector fetches from outside the previous frame is edge replication, no evidence
-    of motion: a block whose content entered the view has no match. ``u`` and ``v`` may carry
-    leading axes (several fields at once).
+    of motion: a block whose content entered the view has no match.
     """
     h, w = shape
-    x0, x1, y0, y1 = _block_bounds(h, w, n)
-    # Overlap of [x0, x1) - u with [0, w), and the same in y, over the block's real area.
-    wide = np.minimum(x1 - u, w) - np.maximum(x0 - u, 0.0)
-    tall = np.minimum(y1 - v, h) - np.maximum(y0 - v, 0.0)
-    return _f32(np.maximum(wide, 0.0) * np.maximum(tall, 0.0) / ((x1 - x0) * (y1 - y0)))
-
-
-def _inside_weight(inside: F32) -> F32:
-    """Full weight for a match wholly inside the previous frame, none once half of it is not."""
-    return _f32(np.clip(2.0 * inside - 1.0, 0.0, 1.0))
+    c = np.ascontiguousarray
+    return kernels.inside_weight(c(u, np.float32), c(v, np.float32), n, h, w)
 
 
 def _push_pull(u: F32, v: F32, conf: F32) -> tuple[F32, F32, F32]:
@@ -441,48 +413,46 @@ def _finest(
             sub = vec.astype(np.float32)
         else:  # the diamond is around the final vector: fit it wherever it is a minimum
             sub = _subpixel_from_diamond(
-                vec, centre, list(around), np.ones(centre.shape, bool), cfg.subpixel
+                vec, centre, around, np.ones(centre.shape, bool), cfg.subpixel
             )
-    tensor = _Tensor(means[0], means[1], means[2])
-    return _weigh(sub, centre, list(around), tensor, cfg, shape=shape, n=lv.n)
+    return _weigh(sub, centre, around, means, cfg, shape=shape, n=lv.n)
 
 
 def _weigh(
     sub: F32,
     centre: F32,
-    side: list[F32],
-    tensor: _Tensor,
+    side: F32,
+    means: F32,
     cfg: FlowConfig,
     *,
     shape: tuple[int, int],
     n: int,
 ) -> BlockFlow:
-    """Weights of the finest level's vectors, and the fill of the blocks that weigh little."""
-    # Texture: the smaller eigenvalue of the structure tensor (an edge has one large one).
-    w_tex = _texture_weight(tensor.lambda_min, cfg)
-    # Distinctness: how much the SAD rises around the minimum in the least-rising direction
-    # (an edge only rises across itself). A block with a neighbour one pixel away lower than
-    # its own vector is no minimum: it weighs nothing.
-    lowest = np.minimum(np.minimum(side[0], side[1]), np.minimum(side[2], side[3]))
-    rise = np.maximum(lowest - centre, 0.0)
-    w_dist = rise / (rise + cfg.distinct_floor)
-    conf = w_tex * w_dist * _real_fraction(shape, n)
-    u, v = sub[..., 0], sub[..., 1]
-    own = conf * _inside_weight(_match_inside(shape, n, u, v))
+    """Weights of the finest level's vectors, and the fill of the blocks that weigh little.
+
+    Texture: the smaller eigenvalue of the structure tensor (an edge has one large one).
+    Distinctness: how much the SAD rises around the minimum in the least-rising direction (an
+    edge only rises across itself); a block with a neighbour one pixel away lower than its own
+    vector is no minimum: it weighs nothing."""
+    conf = kernels.block_confidence(
+        means, centre, side, _real_fraction(shape, n), cfg.texture_floor**2, cfg.distinct_floor
+    )
+    u, v = np.ascontiguousarray(sub[..., 0]), np.ascontiguousarray(sub[..., 1])
+    own = conf * _inside_weight(shape, n, u, v)
     if cfg.fill_below > 0:
         fu, fv, support = _push_pull(u, v, _f32(own))
         # Where no neighbourhood is trusted either (a frame of sky), the block keeps its own.
-        keep = np.maximum(np.minimum(own * (1.0 / cfg.fill_below), 1.0), 1.0 - support)
-        u = fu + keep * (u - fu)
-        v = fv + keep * (v - fv)
+        c = np.ascontiguousarray
+        u, v = kernels.fill_in(u, v, c(fu), c(fv), own, c(support), 1.0 / cfg.fill_below)
         # New content can match anything: judge it by the neighbourhood's vector as well.
-        inside = _match_inside(shape, n, np.stack([u, fu]), np.stack([v, fv])).min(axis=0)
+        inside = np.minimum(_inside_weight(shape, n, u, v), _inside_weight(shape, n, fu, fv))
     else:
-        inside = _match_inside(shape, n, u, v)
+        inside = _inside_weight(shape, n, u, v)
+    tensor = _Tensor(means[0], means[1], means[2])
     return BlockFlow(
         u=np.asarray(u, np.float32),
         v=np.asarray(v, np.float32),
-        weight=np.asarray(conf * _inside_weight(inside), np.float32),
+        weight=np.asarray(conf * inside, np.float32),
         sad=np.asarray(centre, np.float32),
         block_px=n,
         shape=shape,
@@ -655,7 +625,7 @@ def block_flow(
         limit = max(2, cfg.max_flow_px // scale)
         lv = _Level(pyr_cur[level], pyr_prev[level], n)
         alternatives = [
-            _clamp(np.rint(_resample_grid(f, lv.rows, lv.cols) / scale), limit)
+            _grid_vectors(f, lv.rows, lv.cols, 1.0 / scale, limit)
             for f in (prior, predicted)
             if f is not None and level in (0, levels - 1)
         ]
@@ -671,7 +641,7 @@ def block_flow(
             zero = np.zeros_like(vec)
             alternatives = [_beyond(a, zero, radius, vec) for a in alternatives]
         else:
-            vec = _clamp(np.rint(2.0 * _resample_grid(sub, lv.rows, lv.cols)), limit)
+            vec = _grid_vectors(sub, lv.rows, lv.cols, 2.0, limit)
             if level == 0:
                 # Within a pixel of the parent's vector the Lucas-Kanade step looks anyway.
                 alternatives = [_beyond(a, vec, 1, vec) for a in alternatives]
@@ -689,5 +659,5 @@ def block_flow(
         vec, sad, around, settled = diamond_blocks(
             lv.cur, lv.prev, vec, lv.stacked(alternatives), n, cfg.refine_radius_px, limit
         )
-        sub = _subpixel_from_diamond(vec, sad, list(around), settled, "parabola")
+        sub = _subpixel_from_diamond(vec, sad, around, settled, "parabola")
     raise AssertionError("unreachable: the loop returns on the finest level")

@@ -537,6 +537,165 @@ def _tensor_sums(
     return sxx, sxy, syy, gxc, gyc
 
 
+# --- the block flow between its levels: candidate fields and weights ---------------------------
+# Elementwise passes over the grid of blocks (1200 at 320 x 240): numpy's per-call cost is most
+# of theirs. The same arithmetic, in the same precision and order, to the bit.
+
+
+@numba.njit(cache=True, nogil=True)
+def grid_vectors(field: F32, rows: int, cols: int, factor: float, limit: int) -> I32:
+    """A per-block (r, c, 2) field resampled onto a rows x cols grid (the nearest block: the
+    parent of block r on the next coarser level is block r // 2 there), times ``factor``
+    (float32), rounded half to even and clamped to +-``limit``: integer vectors."""
+    fr, fc = field.shape[0], field.shape[1]
+    out = np.empty((rows, cols, 2), np.int32)
+    f = np.float32(factor)
+    for r in range(rows):
+        sr = min((r * fr) // rows, fr - 1)
+        for c in range(cols):
+            sc = min((c * fc) // cols, fc - 1)
+            for k in range(2):
+                value = np.rint(field[sr, sc, k] * f)
+                out[r, c, k] = int(min(max(value, -limit), limit))
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def beyond(field: I32, centre: I32, reach: int, otherwise: I32) -> I32:
+    """``field`` where it lies more than ``reach`` (Chebyshev) from ``centre``, else
+    ``otherwise`` (all (rows, cols, 2))."""
+    rows, cols = field.shape[0], field.shape[1]
+    out = np.empty((rows, cols, 2), np.int32)
+    for r in range(rows):
+        for c in range(cols):
+            d = max(abs(field[r, c, 0] - centre[r, c, 0]), abs(field[r, c, 1] - centre[r, c, 1]))
+            src = field if d > reach else otherwise
+            out[r, c, 0] = src[r, c, 0]
+            out[r, c, 1] = src[r, c, 1]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def odd_neighbour(vec: I32) -> I32:
+    """Per block, the 4-neighbour vector (up, down, left, right; the edge replicated) most
+    different (Chebyshev) from its own, where that is by more than a pixel; the first on a
+    tie; elsewhere the block's own."""
+    rows, cols = vec.shape[0], vec.shape[1]
+    out = np.empty((rows, cols, 2), np.int32)
+    for r in range(rows):
+        for c in range(cols):
+            bu, bv = vec[r, c, 0], vec[r, c, 1]
+            best_d = 1
+            for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+                nr = min(max(r + dr, 0), rows - 1)
+                nc = min(max(c + dc, 0), cols - 1)
+                nu, nv = vec[nr, nc, 0], vec[nr, nc, 1]
+                d = max(abs(nu - vec[r, c, 0]), abs(nv - vec[r, c, 1]))
+                if d > best_d:
+                    best_d = d
+                    bu, bv = nu, nv
+            out[r, c, 0] = bu
+            out[r, c, 1] = bv
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def parabola_subpixel(vec: I32, sad: F32, side: F32, settled: NDArray[np.bool_]) -> F32:
+    """The integer vectors plus, where ``settled``, the offset of the parabola's minimum
+    through the SADs one pixel around (``side``: +u, -u, +v, -v), in [-0.5, 0.5] and 0 where
+    they do not curve upwards (float32)."""
+    rows, cols = vec.shape[0], vec.shape[1]
+    out = np.empty((rows, cols, 2), np.float32)
+    two = np.float32(2.0)
+    half = np.float32(0.5)
+    flat = np.float32(1e-6)
+    for r in range(rows):
+        for c in range(cols):
+            for k in range(2):
+                value = np.float32(vec[r, c, k])
+                if settled[r, c]:
+                    plus, minus = side[2 * k, r, c], side[2 * k + 1, r, c]
+                    den = minus - two * sad[r, c] + plus
+                    off = np.float32(0.0)
+                    if den > flat:
+                        off = min(max(half * (minus - plus) / den, -half), half)
+                    value += off
+                out[r, c, k] = value
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def block_confidence(
+    means: F32, centre: F32, side: F32, frac: F32, texture_sq: float, distinct: float
+) -> F32:
+    """Per block, the weight of its vector for its texture and for how distinct its SAD
+    minimum is, times ``frac`` (float32): lambda_min / (lambda_min + ``texture_sq``) of the
+    structure tensor (``means``' first three planes: gx gx, gx gy, gy gy) times
+    rise / (rise + ``distinct``), the rise of the lowest SAD around (``side``, 4 planes) over
+    ``centre`` (0 where one around is lower)."""
+    rows, cols = centre.shape
+    out = np.empty((rows, cols), np.float32)
+    zero = np.float32(0.0)
+    half = np.float32(0.5)
+    quarter = np.float32(0.25)
+    floor_t = np.float32(texture_sq)
+    floor_d = np.float32(distinct)
+    for r in range(rows):
+        for c in range(cols):
+            sxx, sxy, syy = means[0, r, c], means[1, r, c], means[2, r, c]
+            d = sxx - syy
+            disc = np.sqrt(max(quarter * (d * d) + sxy * sxy, zero))
+            lam = max(half * (sxx + syy) - disc, zero)
+            w_tex = lam / (lam + floor_t)
+            lowest = min(side[0, r, c], side[1, r, c], side[2, r, c], side[3, r, c])
+            rise = max(lowest - centre[r, c], zero)
+            out[r, c] = w_tex * (rise / (rise + floor_d)) * frac[r, c]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def fill_in(u: F32, v: F32, fu: F32, fv: F32, own: F32, support: F32, gain: float) -> F32:
+    """(2, rows, cols): each block's vector (``u``, ``v``) blended with its neighbourhood's
+    (``fu``, ``fv``) by how much it keeps its own: min(``own`` * ``gain``, 1), but at least
+    1 - ``support`` (where no neighbourhood is trusted either). In float32."""
+    rows, cols = u.shape
+    out = np.empty((2, rows, cols), np.float32)
+    g = np.float32(gain)
+    one = np.float32(1.0)
+    for r in range(rows):
+        for c in range(cols):
+            keep = max(min(own[r, c] * g, one), one - support[r, c])
+            out[0, r, c] = fu[r, c] + keep * (u[r, c] - fu[r, c])
+            out[1, r, c] = fv[r, c] + keep * (v[r, c] - fv[r, c])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def inside_weight(u: F32, v: F32, n: int, height: int, width: int) -> F32:
+    """Per block of the height x width image, the weight of its match by how much of it lies
+    inside the previous frame: the fraction of its real pixels whose match (x - (u, v)) is
+    inside, f, as min(max(2 f - 1, 0), 1) (float32): full wholly inside, none at half."""
+    rows, cols = u.shape
+    out = np.empty((rows, cols), np.float32)
+    w = np.float32(width)
+    h = np.float32(height)
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    two = np.float32(2.0)
+    for r in range(rows):
+        y0 = np.float32(r * n)
+        y1 = min(y0 + np.float32(n), h)
+        for c in range(cols):
+            x0 = np.float32(c * n)
+            x1 = min(x0 + np.float32(n), w)
+            du, dv = u[r, c], v[r, c]
+            wide = min(x1 - du, w) - max(x0 - du, zero)
+            tall = min(y1 - dv, h) - max(y0 - dv, zero)
+            f = max(wide, zero) * max(tall, zero) / ((x1 - x0) * (y1 - y0))
+            out[r, c] = min(max(two * f - one, zero), one)
+    return out
+
+
 # --- the ego-motion fit: residuals and iteratively reweighted least squares -------------------
 
 # The models by number of parameters (``fit_model``'s ``params``): 2 translation, 4 similarity,
@@ -921,11 +1080,25 @@ def warm_up() -> None:
         )  # fmt: skip
     model_residuals(np.eye(3).reshape(1, 3, 3), pts, pts, pts, pts)
     model_flow(np.eye(3), pts, pts)
-    three_point_affines(pts, pts, pts, pts, np.zeros((2, 3), np.intp), 1e-4)
+    picks = np.zeros((2, 3), np.intp)
+    picks.flags.writeable = False  # as egomotion's memo hands them over
+    three_point_affines(pts, pts, pts, pts, picks, 1e-4)
     rows = np.zeros((2, 5), np.float64)
     line_fits(rows, rows, np.zeros(2, np.int64), np.full(2, 5, np.int64))
     model_flow_grid(np.eye(3), pts, pts)
     local_change(np.eye(3), np.zeros((2, 2), np.float64))
+    grid = np.zeros((2, 2, 2), np.int32)
+    grid_vectors(grid.astype(np.float32), 2, 2, 2.0, 2)
+    beyond(grid, grid, 1, grid)
+    odd_neighbour(grid)
+    plane = np.zeros((2, 2), np.float32)
+    parabola_subpixel(grid, plane, np.zeros((4, 2, 2), np.float32), plane > 0)
+    inside_weight(plane, plane, 4, 8, 8)
+    frac = np.zeros((2, 2), np.float32)
+    frac.flags.writeable = False  # as blockflow's memo hands it over
+    means = np.zeros((5, 2, 2), np.float32)
+    block_confidence(means, plane, np.zeros((4, 2, 2), np.float32), frac, 1.0, 0.5)
+    fill_in(plane, plane, plane, plane, plane, plane, 2.0)
     field = np.zeros((5, 5), np.float32)
     offsets = np.zeros(2, np.int64)
     ring_ratio(field, field > 0, offsets, offsets, 0, 1.0)

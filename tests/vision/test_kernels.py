@@ -9,7 +9,7 @@ from numpy.typing import NDArray
 
 from service.config import AppearanceConfig, EgoMotionConfig, FlowConfig
 from service.vision import kernels
-from service.vision.appearance import find_candidates
+from service.vision.appearance import WatchState, find_candidates, watch
 from service.vision.blockflow import block_flow
 from service.vision.detect import Change, change_ratio
 from service.vision.egomotion import fit_egomotion, predict
@@ -242,6 +242,16 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "model_flow",
         "model_flow_grid",
         "ring_ratio",
+        "three_point_affines",
+        "grid_vectors",
+        "beyond",
+        "odd_neighbour",
+        "parabola_subpixel",
+        "inside_weight",
+        "block_confidence",
+        "fill_in",
+        "local_change",
+        "line_fits",
     )
     compiled = {name: len(getattr(kernels, name).signatures) for name in names}
     prev, cur = _image(60, 84, seed=12), _image(60, 84, seed=13)
@@ -249,7 +259,11 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
     block_flow(prev, cur, FlowConfig(subpixel="parabola"))
     sky = np.full((120, 160), 180, np.uint8)
     sky[60:64, 80:84] = 90
-    assert find_candidates(sky, AppearanceConfig())  # the spot went through grow_spot
+    spots = find_candidates(sky, AppearanceConfig())
+    assert spots  # the spot went through grow_spot
+    state, _ = watch(WatchState(), spots, AppearanceConfig(), axis_px=(80.0, 60.0))
+    state, _ = watch(state, spots, AppearanceConfig(), axis_px=(80.0, 60.0))  # seen again
+    assert state.watches[0].frames == 1
     xs, ys = np.arange(8, 320, 16, dtype=np.float32), np.arange(8, 240, 16, dtype=np.float32)
     u = np.full((len(ys), len(xs)), 1.5, np.float32)
     weight = np.ones_like(u)
