@@ -101,10 +101,10 @@ _RELEASE = textwrap.dedent(
 
     kernels.warm_up()
     image = np.random.default_rng(0).random((40, 48)).astype(np.float32)
-    before = kernels.block_tensor(image, image, image, 8, 40, 48)
+    before = kernels.block_tensor(image, 8, 40, 48)
     held_kb, rss_kb = compiler_kb(), status_kb("VmRSS")
     released_mb = prepare_kernels()
-    after = kernels.block_tensor(image, image, image, 8, 40, 48)
+    after = kernels.block_tensor(image, 8, 40, 48)
     left_kb, rss_drop_kb = compiler_kb(), rss_kb - status_kb("VmRSS")
 
     @numba.njit

@@ -296,13 +296,6 @@ def _texture_weight(lam: F32, cfg: FlowConfig) -> F32:
     return _f32(lam / (lam + cfg.texture_floor**2))
 
 
-def _gradients(image: F32) -> tuple[F32, F32]:
-    """Sobel gradients in grey levels per pixel."""
-    gx = _f32(cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=0.125))
-    gy = _f32(cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=0.125))
-    return gx, gy
-
-
 @functools.lru_cache(maxsize=16)
 def _block_bounds(height: int, width: int, n: int) -> tuple[F32, F32, F32, F32]:
     """Each block's real extent: x0, x1 of every column (1, cols) and y0, y1 of every row
@@ -388,17 +381,12 @@ def _finest(
 ) -> BlockFlow:
     """The candidates, sub-pixel vectors and weights on the finest level."""
     h, w = shape
-    gx, gy = _gradients(lv.cur)
-    means = block_tensor(lv.cur, gx, gy, lv.n, h, w)
     if cfg.subpixel == "gradient":
-        sub, centre, around = refine_blocks(
+        sub, centre, around, means = refine_blocks(
             lv.cur,
             lv.prev,
             vec,
             lv.stacked(alternatives),
-            gx,
-            gy,
-            means,
             lv.n,
             cfg.refine_iterations,
             _RIDGE,
@@ -406,6 +394,7 @@ def _finest(
             _LATER_STEP_CLIP,
         )
     else:
+        means = block_tensor(lv.cur, lv.n, h, w)
         vec, centre, around, _ = diamond_blocks(
             lv.cur, lv.prev, vec, lv.stacked(alternatives), lv.n, cfg.refine_iterations, limit
         )

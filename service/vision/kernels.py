@@ -125,22 +125,18 @@ def refine_blocks(
     prev: F32,
     vec: I32,
     alternatives: I32,
-    gx: F32,
-    gy: F32,
-    means: F32,
     n: int,
     steps: int,
     ridge: float,
     first_clip: float,
     later_clip: float,
-) -> tuple[F32, F32, F32]:
+) -> tuple[F32, F32, F32, F32]:
     """The finest level of the block flow, block by block.
 
     ``cur`` is the current image padded to whole n x n blocks (its real part is ``prev``'s
     shape), ``prev`` the previous image, ``vec`` (rows, cols, 2) the parent level's integer
-    vectors, ``alternatives`` (k, rows, cols, 2) integer candidate fields, ``gx``/``gy`` the
-    current image's gradients (grey levels per pixel, cur's shape) and ``means`` their block
-    means (``block_tensor``). Per block, over its real pixels:
+    vectors, ``alternatives`` (k, rows, cols, 2) integer candidate fields. Per block, over its
+    real pixels, with its gradients and their means as ``block_tensor`` has them:
 
     1. the SAD at ``vec`` and at each alternative; the lowest wins (the first on a tie);
     2. ``steps`` Lucas-Kanade steps from the winner, the first clipped to ``first_clip`` px
@@ -154,27 +150,32 @@ def refine_blocks(
        fetch (the same in a smooth field; the distinctness weights were tuned on this).
 
     Returns the sub-pixel vectors (rows, cols, 2), the SAD at the last fetch (no more than
-    the winner's) and the four SADs around it (4, rows, cols).
+    the winner's), the four SADs around it (4, rows, cols) and the blocks' means of the
+    gradients' products (``block_tensor``'s).
     """
     h, w = prev.shape
     rows, cols = vec.shape[0], vec.shape[1]
     sub = np.empty((rows, cols, 2), np.float32)
     centre_out = np.empty((rows, cols), np.float32)
     side = np.empty((4, rows, cols), np.float32)
+    means = np.empty((5, rows, cols), np.float32)
     tile = np.empty((n + 2, n + 2), np.float32)
+    grad = np.empty((2, n, n), np.float32)
     warped = np.empty(cur.shape, np.float32)
     lk = (steps, ridge, first_clip, later_clip)
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
             if n == FULL and nx == FULL and ny == FULL:  # constant sizes: unrolled, vectorised
+                _block_means(cur, grad, means, (r, c, x0, y0), FULL, FULL)
                 su, sv, centre = _refine_block(
-                    cur, prev, vec, alternatives, gx, gy, means, tile, warped, lk,
+                    cur, prev, vec, alternatives, grad, means, tile, warped, lk,
                     (r, c, x0, y0), FULL, FULL, FULL,
                 )  # fmt: skip
             else:
+                _block_means(cur, grad, means, (r, c, x0, y0), nx, ny)
                 su, sv, centre = _refine_block(
-                    cur, prev, vec, alternatives, gx, gy, means, tile, warped, lk,
+                    cur, prev, vec, alternatives, grad, means, tile, warped, lk,
                     (r, c, x0, y0), n, nx, ny,
                 )  # fmt: skip
             sub[r, c, 0] = su
@@ -191,7 +192,7 @@ def refine_blocks(
                 around = _rim_sads(cur, warped, x0, y0, nx, ny)
             for k in range(4):
                 side[k, r, c] = around[k]
-    return sub, centre_out, side
+    return sub, centre_out, side, means
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
@@ -200,8 +201,7 @@ def _refine_block(
     prev: F32,
     vec: I32,
     alternatives: I32,
-    gx: F32,
-    gy: F32,
+    grad: F32,
     means: F32,
     tile: F32,
     warped: F32,
@@ -257,8 +257,8 @@ def _refine_block(
         for i in range(ny):
             for j in range(nx):
                 q = tile[i + 1, j + 1]
-                bx += gx[y0 + i, x0 + j] * q
-                by += gy[y0 + i, x0 + j] * q
+                bx += grad[0, i, j] * q
+                by += grad[1, i, j] * q
         ex = gxc - np.float64(bx) / count  # mean of gx * (cur - fetched)
         ey = gyc - np.float64(by) / count
         clip = first_clip if step == 0 else later_clip
@@ -500,41 +500,79 @@ def _diamond_block(
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
-def block_tensor(cur: F32, gx: F32, gy: F32, n: int, h: int, w: int) -> F32:
+def block_tensor(cur: F32, n: int, h: int, w: int) -> F32:
     """Per block of the h x w image's real pixels (``cur`` may be padded beyond them), the
-    means of gx*gx, gx*gy, gy*gy, gx*cur and gy*cur: (5, rows, cols)."""
+    means of gx*gx, gx*gy, gy*gy, gx*cur and gy*cur: (5, rows, cols), gx and gy the Sobel
+    gradients of ``cur`` (3 x 3, grey levels per pixel, its edge reflected as cv2.Sobel's
+    BORDER_REFLECT_101), computed block by block (no gradient image is stored)."""
     rows, cols = -(-h // n), -(-w // n)
     out = np.empty((5, rows, cols), np.float32)
+    grad = np.empty((2, n, n), np.float32)
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
             if nx == FULL and ny == FULL:  # constant sizes: unrolled, vectorised
-                sums = _tensor_sums(cur, gx, gy, x0, y0, FULL, FULL)
+                _block_means(cur, grad, out, (r, c, x0, y0), FULL, FULL)
             else:
-                sums = _tensor_sums(cur, gx, gy, x0, y0, nx, ny)
-            count = nx * ny
-            for k in range(5):
-                out[k, r, c] = np.float64(sums[k]) / count
+                _block_means(cur, grad, out, (r, c, x0, y0), nx, ny)
     return out
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _tensor_sums(
-    cur: F32, gx: F32, gy: F32, x0: int, y0: int, nx: int, ny: int
-) -> tuple[np.float32, np.float32, np.float32, np.float32, np.float32]:
-    """Sums of gx*gx, gx*gy, gy*gy, gx*cur and gy*cur over a block's real pixels (float32)."""
+def _block_means(
+    cur: F32, grad: F32, means: F32, at: tuple[int, int, int, int], nx: int, ny: int
+) -> None:
+    """The block at (row, col, x0, y0) of ``at``: its Sobel gradients into ``grad`` (2, n, n)
+    and the means of gx*gx, gx*gy, gy*gy, gx*cur and gy*cur over its ``nx`` x ``ny`` real
+    pixels into ``means`` (5, rows, cols)."""
+    r, c, x0, y0 = at
+    hp, wp = cur.shape
+    eighth = np.float32(0.125)
+    two = np.float32(2.0)
     sxx = sxy = syy = gxc = gyc = np.float32(0.0)
     for i in range(ny):
+        y = y0 + i
+        up = _reflect(y - 1, hp)
+        down = _reflect(y + 1, hp)
         for j in range(nx):
-            a = gx[y0 + i, x0 + j]
-            b = gy[y0 + i, x0 + j]
-            p = cur[y0 + i, x0 + j]
+            x = x0 + j
+            left = _reflect(x - 1, wp)
+            right = _reflect(x + 1, wp)
+            a = eighth * (
+                (cur[up, right] - cur[up, left])
+                + two * (cur[y, right] - cur[y, left])
+                + (cur[down, right] - cur[down, left])
+            )
+            b = eighth * (
+                (cur[down, left] - cur[up, left])
+                + two * (cur[down, x] - cur[up, x])
+                + (cur[down, right] - cur[up, right])
+            )
+            grad[0, i, j] = a
+            grad[1, i, j] = b
+            p = cur[y, x]
             sxx += a * a
             sxy += a * b
             syy += b * b
             gxc += a * p
             gyc += b * p
-    return sxx, sxy, syy, gxc, gyc
+    count = nx * ny
+    means[0, r, c] = np.float64(sxx) / count
+    means[1, r, c] = np.float64(sxy) / count
+    means[2, r, c] = np.float64(syy) / count
+    means[3, r, c] = np.float64(gxc) / count
+    means[4, r, c] = np.float64(gyc) / count
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _reflect(i: int, size: int) -> int:
+    """Index ``i`` one step beyond [0, size) reflected about the edge pixel (BORDER_REFLECT_101:
+    -1 is 1, size is size - 2); a single pixel stays itself."""
+    if i < 0:
+        return min(-i, size - 1)
+    if i >= size:
+        return max(2 * size - 2 - i, 0)
+    return i
 
 
 # --- the block flow between its levels: candidate fields and weights ---------------------------
@@ -1067,10 +1105,10 @@ def warm_up() -> None:
     image = np.zeros((2 * n, 2 * n), np.float32)
     vec = np.zeros((2, 2, 2), np.int32)
     none = np.zeros((0, 2, 2, 2), np.int32)
-    means = block_tensor(image, image, image, n, 2 * n, 2 * n)
+    block_tensor(image, n, 2 * n, 2 * n)
     search_blocks(image, image, n, 1, none)
     diamond_blocks(image, image, vec, none, n, 1, 2)
-    refine_blocks(image, image, vec, none, image, image, means, n, 1, 0.05, 1.5, 0.5)
+    refine_blocks(image, image, vec, none, n, 1, 0.05, 1.5, 0.5)
     pts = np.zeros(9, np.float64)
     edges = np.zeros((3, 6), np.float64)
     for params in (2, 4, 6, 8):

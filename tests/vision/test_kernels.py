@@ -158,14 +158,10 @@ def test_refine_recovers_a_subpixel_shift_and_never_ends_above_the_winner() -> N
     moved = cv2.warpAffine(scene, shift, (80, 80), flags=cv2.INTER_CUBIC)
     prev = np.ascontiguousarray(scene[8:72, 8:72])
     cur = np.ascontiguousarray(moved[8:72, 8:72])
-    gx = np.asarray(cv2.Sobel(cur, cv2.CV_32F, 1, 0, ksize=3, scale=0.125), np.float32)
-    gy = np.asarray(cv2.Sobel(cur, cv2.CV_32F, 0, 1, ksize=3, scale=0.125), np.float32)
-    means = kernels.block_tensor(cur, gx, gy, n, 64, 64)
     start = np.zeros((8, 8, 2), np.int32)
     none = np.zeros((0, 8, 8, 2), np.int32)
-    sub, centre, _ = kernels.refine_blocks(
-        cur, prev, start, none, gx, gy, means, n, 2, 0.05, 1.5, 0.5
-    )
+    sub, centre, _, means = kernels.refine_blocks(cur, prev, start, none, n, 2, 0.05, 1.5, 0.5)
+    assert np.array_equal(means, kernels.block_tensor(cur, n, 64, 64))
     inner = np.s_[1:-1, 1:-1]
     err = np.hypot(sub[inner][..., 0] - 0.3, sub[inner][..., 1] + 0.4)
     assert float(np.median(err)) < 0.05
@@ -185,14 +181,9 @@ def test_refine_on_partial_blocks_matches_whole_ones() -> None:
     moved = cv2.warpAffine(scene, shift, (80, 80), flags=cv2.INTER_CUBIC)
     prev = np.ascontiguousarray(scene[8:70, 8:69])  # 62 x 61: the last row and column partial
     cur = _padded(np.ascontiguousarray(moved[8:70, 8:69]), n)
-    gx = np.asarray(cv2.Sobel(cur, cv2.CV_32F, 1, 0, ksize=3, scale=0.125), np.float32)
-    gy = np.asarray(cv2.Sobel(cur, cv2.CV_32F, 0, 1, ksize=3, scale=0.125), np.float32)
-    means = kernels.block_tensor(cur, gx, gy, n, 62, 61)
     start = np.zeros((8, 8, 2), np.int32)
     none = np.zeros((0, 8, 8, 2), np.int32)
-    sub, centre, _ = kernels.refine_blocks(
-        cur, prev, start, none, gx, gy, means, n, 2, 0.05, 1.5, 0.5
-    )
+    sub, centre, _, _ = kernels.refine_blocks(cur, prev, start, none, n, 2, 0.05, 1.5, 0.5)
     err = np.hypot(sub[..., 0] - 0.3, sub[..., 1] + 0.4)
     partial = np.concatenate([err[1:-1, -1], err[-1, 1:-1]])  # away from the image's corners
     assert float(np.median(err[1:-1, 1:-1])) < 0.05
@@ -205,24 +196,21 @@ def test_refine_on_partial_blocks_matches_whole_ones() -> None:
 
 
 def test_block_tensor_is_the_block_mean_of_the_products() -> None:
-    """The tensor's five means over each block's real pixels are numpy's: the whole 8 x 8
-    blocks (compiled with constant sizes) and the partial ones along the edges (4 x 3 real
-    pixels in the corner)."""
+    """The tensor's five means over each block's real pixels are those of cv2.Sobel's
+    gradients (its edge reflected) and the image: the whole 8 x 8 blocks (compiled with
+    constant sizes) and the partial ones along the edges (4 x 3 real pixels in the corner)."""
     n = 8
-    image = _image(20, 27, seed=9)
-    gx = _image(20, 27, seed=10)
-    gy = _image(20, 27, seed=11)
-    pad = lambda a: _padded(a, n)  # noqa: E731 - three uses in one expression
-    means = kernels.block_tensor(pad(image), pad(gx), pad(gy), n, 20, 27)
+    image = _padded(_image(20, 27, seed=9), n)  # 24 x 32: the blocks read their real part
+    gx = cv2.Sobel(image, cv2.CV_64F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(image, cv2.CV_64F, 0, 1, ksize=3, scale=0.125)
+    means = kernels.block_tensor(image, n, 20, 27)
     assert means.shape == (5, 3, 4)
     expect = [gx * gx, gx * gy, gy * gy, gx * image, gy * image]
     for r in range(3):
         for c in range(4):
-            ys, xs = np.s_[r * n : r * n + n], np.s_[c * n : c * n + n]
+            ys, xs = np.s_[r * n : min(r * n + n, 20)], np.s_[c * n : min(c * n + n, 27)]
             for k, product in enumerate(expect):
-                assert means[k, r, c] == pytest.approx(
-                    float(product[ys, xs].astype(np.float64).mean()), rel=1e-4
-                )
+                assert means[k, r, c] == pytest.approx(float(product[ys, xs].mean()), rel=1e-4)
 
 
 def test_warm_up_compiles_what_the_pipeline_calls() -> None:
