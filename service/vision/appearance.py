@@ -46,6 +46,7 @@ Pure: state in, state out.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 from typing import Any
@@ -119,7 +120,6 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
         return ()
     cell = _CELL_PX
     win = max((cfg.ratio_window_px >> level) // cell, 1) | 1  # in cells
-    three = np.ones((3, 3), np.uint8)
     seeds: list[tuple[NDArray[Any], ...]] = []  # per top-hat: ratio, which, x, y, local mean
     resp = _Responses(_top_hats(work, side), _top_hats(work, side, vertical=True), side)
     gw, gh = -(-w // cell), -(-h // cell)
@@ -128,18 +128,13 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
         cells = cv2.resize(response, (gw, gh), interpolation=cv2.INTER_AREA)
         local = np.asarray(cv2.blur(cells.astype(np.float32), (win, win)), np.float32)
         bar = np.ceil(np.maximum(cfg.min_ratio * local, cfg.min_contrast))
-        bar_px = cv2.resize(
-            np.minimum(bar, 255).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST
+        # Local maxima (of their 3 x 3 neighbourhood) that reach their cell's bar, away from
+        # the edge, row by row.
+        points = kernels.seed_points(
+            response, np.minimum(bar, 255).astype(np.uint8), *_cell_maps((gh, gw), (h, w)), edge
         )
-        seed = cv2.bitwise_and(
-            cv2.compare(response, bar_px, cv2.CMP_GE),
-            cv2.compare(response, cv2.dilate(response, three), cv2.CMP_GE),
-        )
-        seed[:edge], seed[h - edge :], seed[:, :edge], seed[:, w - edge :] = 0, 0, 0, 0
-        points = cv2.findNonZero(seed)
-        if points is None:
+        if not len(points):
             continue
-        points = points.reshape(-1, 2).astype(np.intp)
         xs, ys = points[:, 0], points[:, 1]
         around = local[ys // cell, xs // cell]
         ratio = (response[ys, xs] / np.maximum(around, 1.0)).astype(np.float32)
@@ -163,6 +158,24 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
         )
     ]
     return tuple(_to_input(c, level) for c in found)
+
+
+@functools.lru_cache(maxsize=8)
+def _cell_maps(
+    cells: tuple[int, int], shape: tuple[int, int]
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The cell of each column and of each row (x, y maps) when a ``cells`` grid is stretched
+    over an image of ``shape``, as cv2.resize's nearest neighbour places them (a memo: the
+    sizes repeat; read-only)."""
+    (gh, gw), (h, w) = cells, shape
+    maps = []
+    for n_cells, n_px in ((gw, w), (gh, h)):
+        index = np.arange(n_cells, dtype=np.float32)[None, :]
+        stretched = cv2.resize(index, (n_px, 1), interpolation=cv2.INTER_NEAREST)
+        cell = np.ascontiguousarray(np.asarray(stretched, np.float32)[0].astype(np.intp))
+        cell.flags.writeable = False
+        maps.append(cell)
+    return maps[0], maps[1]
 
 
 def _line_px(cfg: AppearanceConfig) -> int:

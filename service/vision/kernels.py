@@ -1142,6 +1142,9 @@ def warm_up() -> None:
     ring_ratio(field, field > 0, offsets, offsets, 0, 1.0)
     spots = np.zeros((9, 9), np.uint8)
     grow_spot(spots, spots, spots, 4, 4, 1.0, 3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
+    cells = np.zeros(9, np.intp)
+    cells.flags.writeable = False  # as appearance's memo hands them over
+    seed_points(spots, spots, cells, cells, 1)
     seeds = np.array([[0, 4, 4]], np.int64)
     spot_params = (3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
     grow_seeds((spots, spots), (spots, spots), seeds, np.ones(1), 1, spot_params)
@@ -1228,6 +1231,45 @@ def ring_ratio(
             mid = (ring[half - 1] + ring[half]) / two if k % 2 == 0 else ring[half]
             out[r, c] = pad[r + reach, c + reach] / max(mid, low)
     return out
+
+
+# --- the appearance cue: the seeds of spots ------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def seed_points(
+    response: NDArray[np.uint8],
+    bar: NDArray[np.uint8],
+    xmap: NDArray[np.intp],
+    ymap: NDArray[np.intp],
+    edge: int,
+) -> NDArray[np.intp]:
+    """(k, 2) the pixels (x, y), row by row, at least ``edge`` (>= 1) from the image's edge,
+    whose ``response`` reaches the ``bar`` of their cell (the cell of pixel (x, y) is
+    (ymap[y], xmap[x])) and is the maximum of their 3 x 3 neighbourhood (ties included)."""
+    h, w = response.shape
+    out = np.empty((64, 2), np.intp)
+    k = 0
+    for y in range(edge, h - edge):
+        for x in range(edge, w - edge):
+            value = response[y, x]
+            if value < bar[ymap[y], xmap[x]]:
+                continue
+            top = max(
+                response[y - 1, x - 1], response[y - 1, x], response[y - 1, x + 1],
+                response[y, x - 1], response[y, x + 1],
+                response[y + 1, x - 1], response[y + 1, x], response[y + 1, x + 1],
+            )  # fmt: skip
+            if value < top:
+                continue
+            if k == out.shape[0]:
+                grown = np.empty((2 * k, 2), np.intp)
+                grown[:k] = out
+                out = grown
+            out[k, 0] = x
+            out[k, 1] = y
+            k += 1
+    return out[:k]
 
 
 # --- the appearance cue: one seed grown into its spot ------------------------------------------

@@ -9,7 +9,7 @@ from numpy.typing import NDArray
 
 from service.config import AppearanceConfig, EgoMotionConfig, FlowConfig
 from service.vision import kernels
-from service.vision.appearance import WatchState, find_candidates, watch
+from service.vision.appearance import WatchState, _cell_maps, find_candidates, watch
 from service.vision.blockflow import block_flow
 from service.vision.detect import Change, change_ratio
 from service.vision.egomotion import fit_egomotion, predict
@@ -225,6 +225,7 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "refine_blocks",
         "grow_spot",
         "grow_seeds",
+        "seed_points",
         "fit_model",
         "model_residuals",
         "model_flow",
@@ -505,3 +506,29 @@ def test_grow_seeds_skips_seeds_inside_a_spot_found_and_stops_at_most() -> None:
     alone = kernels.grow_spot(response, response, other, 41, 29, 6.0, *params)
     assert alone[0]
     assert tuple(measures[1]) == pytest.approx(alone[5:])
+
+
+@pytest.mark.parametrize("shape", [(240, 320), (180, 320), (61, 83)])
+def test_seed_points_are_opencvs_local_maxima_over_the_cells_bars(shape: tuple[int, int]) -> None:
+    """The seeds are the pixels away from the edge that reach their cell's bar (the bars
+    stretched over the image as cv2.resize's nearest neighbour does, also where the cells do
+    not divide the image) and equal the 3 x 3 dilation: what OpenCV's compare, dilate and
+    findNonZero give, in the same order."""
+    h, w = shape
+    rng = np.random.default_rng(h + w)
+    response = np.asarray(
+        cv2.GaussianBlur((rng.random(shape) ** 6 * 255).astype(np.uint8), (3, 3), 0.8)
+    )
+    gw, gh = -(-w // 8), -(-h // 8)
+    bar = rng.integers(0, 40, (gh, gw)).astype(np.uint8)
+    edge = 6
+    stretched = cv2.resize(bar, (w, h), interpolation=cv2.INTER_NEAREST)
+    seed = cv2.bitwise_and(
+        cv2.compare(response, stretched, cv2.CMP_GE),
+        cv2.compare(response, cv2.dilate(response, np.ones((3, 3), np.uint8)), cv2.CMP_GE),
+    )
+    seed[:edge], seed[h - edge :], seed[:, :edge], seed[:, w - edge :] = 0, 0, 0, 0
+    expect = cv2.findNonZero(seed).reshape(-1, 2)
+    got = kernels.seed_points(response, bar, *_cell_maps((gh, gw), (h, w)), edge)
+    assert len(expect) > 10
+    assert np.array_equal(got, expect)
