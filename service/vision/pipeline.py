@@ -15,6 +15,7 @@ Both travel with the flow field as a ``CompensatedFlow``; a plain ``FlowField`` 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, fields, replace
 from typing import Protocol
 
@@ -257,13 +258,7 @@ def _unexplained(blocks: Change, bar: float, most: int) -> NDArray[np.intp]:
 def _to_field(
     bf: BlockFlow, frame_id: int, t: float, shape: tuple[int, int], scale: float
 ) -> FlowField:
-    hs, ws = bf.shape
-    xs, ys = block_centers(hs, ws, bf.block_px)
-
-    # Working-image coordinates to input-frame pixels: pixel centres scale about -0.5.
-    def to_input(c: F32) -> F32:
-        return ((c + 0.5) * scale - 0.5).astype(np.float32)
-
+    xs, ys = _input_centers(bf.shape, bf.block_px, shape, scale)
     return FlowField(
         frame_id=frame_id,
         t_capture=t,
@@ -271,12 +266,31 @@ def _to_field(
         u_px=(bf.u * scale).astype(np.float32),
         v_px=(bf.v * scale).astype(np.float32),
         weight=bf.weight,
-        centers_x_px=np.minimum(to_input(xs), shape[1] - 1).astype(np.float32),
-        centers_y_px=np.minimum(to_input(ys), shape[0] - 1).astype(np.float32),
+        centers_x_px=xs,
+        centers_y_px=ys,
         block_px=int(bf.block_px * scale),
         frame_shape=shape,
         sad=bf.sad,
     )
+
+
+@functools.lru_cache(maxsize=8)
+def _input_centers(
+    work_shape: tuple[int, int], block_px: int, shape: tuple[int, int], scale: float
+) -> tuple[F32, F32]:
+    """The block centres (x of each column, y of each row) in input-frame pixels, within the
+    frame (a memo: the sizes repeat; read-only)."""
+    hs, ws = work_shape
+    xs, ys = block_centers(hs, ws, block_px)
+
+    # Working-image coordinates to input-frame pixels: pixel centres scale about -0.5.
+    def to_input(c: F32, size: int) -> F32:
+        out = np.minimum(((c + 0.5) * scale - 0.5).astype(np.float32), size - 1)
+        out = out.astype(np.float32)
+        out.flags.writeable = False
+        return out
+
+    return to_input(xs, shape[1]), to_input(ys, shape[0])
 
 
 def _empty_flow(
