@@ -101,13 +101,9 @@ def _spread_score(agree: NDArray[np.bool_], flat: NDArray[np.intp], grid: tuple[
     few faint wisps) cannot outvote a background spread over the frame. Ties go to the plain
     count."""
     rows, cols = grid
-    n = _SCORE_CELLS
-    cell = ((flat // cols) * n // rows) * n + (flat % cols) * n // cols
-    k = agree.shape[0]
-    hyp, blk = np.nonzero(agree)
-    counts = np.bincount(hyp * n * n + cell[blk], minlength=k * n * n).reshape(k, n * n)
-    cap = max(2, -(-agree.shape[1] // (n * n)))
-    return np.asarray(np.minimum(counts, cap).sum(axis=1) + 1e-3 * agree.sum(axis=1), np.float64)
+    return kernels.spread_score(
+        np.ascontiguousarray(agree), np.ascontiguousarray(flat, np.intp), rows, cols, _SCORE_CELLS
+    )
 
 
 @functools.lru_cache(maxsize=_MAX_SCORE_BLOCKS + 1)

@@ -852,6 +852,35 @@ def _map_point(h: NDArray[np.float64], x: float, y: float) -> tuple[float, float
 
 
 @numba.njit(cache=True, nogil=True)
+def spread_score(
+    agree: NDArray[np.bool_], flat: NDArray[np.intp], rows: int, cols: int, cells: int
+) -> NDArray[np.float64]:
+    """Per hypothesis (row of ``agree``: hypotheses x blocks, the blocks at flat indices
+    ``flat`` of a rows x cols grid), the agreeing blocks counted at most an even share
+    (max(2, ceil(blocks / cells^2))) in each cell of a cells x cells grid over the frame, plus
+    1e-3 times the plain count (ties go to it)."""
+    k, m = agree.shape
+    cap = max(2, -(-m // (cells * cells)))
+    cell = np.empty(m, np.intp)
+    for b in range(m):
+        cell[b] = ((flat[b] // cols) * cells // rows) * cells + (flat[b] % cols) * cells // cols
+    counts = np.zeros(cells * cells, np.int64)
+    out = np.empty(k, np.float64)
+    for h in range(k):
+        counts[:] = 0
+        plain = 0
+        for b in range(m):
+            if agree[h, b]:
+                counts[cell[b]] += 1
+                plain += 1
+        capped = 0
+        for q in range(cells * cells):
+            capped += min(counts[q], cap)
+        out[h] = capped + 1e-3 * plain
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def three_point_affines(
     nx: NDArray[np.float64],
     ny: NDArray[np.float64],
@@ -1121,6 +1150,7 @@ def warm_up() -> None:
     picks = np.zeros((2, 3), np.intp)
     picks.flags.writeable = False  # as egomotion's memo hands them over
     three_point_affines(pts, pts, pts, pts, picks, 1e-4)
+    spread_score(np.zeros((2, 9), np.bool_), np.arange(9, dtype=np.intp), 3, 3, 2)
     rows = np.zeros((2, 5), np.float64)
     line_fits(rows, rows, np.zeros(2, np.int64), np.full(2, 5, np.int64))
     model_flow_grid(np.eye(3), pts, pts)

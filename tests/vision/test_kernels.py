@@ -232,6 +232,7 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "model_flow_grid",
         "ring_ratio",
         "three_point_affines",
+        "spread_score",
         "grid_vectors",
         "beyond",
         "odd_neighbour",
