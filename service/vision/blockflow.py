@@ -228,19 +228,12 @@ def _lambda_min(sxx: F32, sxy: F32, syy: F32) -> F32:
     return _f32(np.maximum(half_tr - disc, 0.0))
 
 
-def principal_axes(sxx: F32, sxy: F32, syy: F32) -> tuple[F32, F32, F32, F32]:
-    """(lambda_max, lambda_min, ex, ey) of [[sxx, sxy], [sxy, syy]], elementwise: (ex, ey) is
-    the unit eigenvector of lambda_max (across an edge), (1, 0) where the tensor is isotropic."""
-    half_tr = 0.5 * (sxx + syy)
-    disc = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
-    lam_max = half_tr + disc
-    lam_min = np.maximum(half_tr - disc, 0.0)
-    ex, ey = sxy, lam_max - sxx
-    norm = np.hypot(ex, ey)
-    flat = norm < 1e-9
-    ex = np.where(flat, 1.0, ex / np.where(flat, 1.0, norm))
-    ey = np.where(flat, 0.0, ey / np.where(flat, 1.0, norm))
-    return _f32(lam_max), _f32(lam_min), _f32(ex), _f32(ey)
+def principal_axes(tensor: F32) -> tuple[F32, F32, F32, F32]:
+    """(lambda_max, lambda_min, ex, ey) of each block's [[sxx, sxy], [sxy, syy]] (``tensor``:
+    rows, cols, 3): (ex, ey) is the unit eigenvector of lambda_max (across an edge), (1, 0)
+    where the tensor is isotropic."""
+    axes = kernels.principal_axes(np.ascontiguousarray(tensor, np.float32))
+    return axes[0], axes[1], axes[2], axes[3]
 
 
 @dataclass(frozen=True, slots=True)
@@ -265,7 +258,7 @@ def edge_normals(flow: BlockFlow, cfg: FlowConfig, below: float) -> EdgeNormals:
     if flow.tensor is None:
         return EdgeNormals(np.zeros(0, np.intp), empty, empty, empty, empty)
     t = flow.tensor
-    lam_max, lam_min, ex, ey = principal_axes(t[..., 0], t[..., 1], t[..., 2])
+    lam_max, lam_min, ex, ey = principal_axes(t)
     vec = flow.raw if flow.raw is not None else flow.vectors
     u, v = vec[..., 0], vec[..., 1]
     n = flow.block_px

@@ -170,7 +170,7 @@ def _aperture_speed(res: Residual, tensor: F32, floor: float) -> F32:
     sqrt(lambda_min / lambda_max) of its structure tensor (but not below sqrt(floor)): a
     Mahalanobis distance in units of the across-edge uncertainty. Isotropic texture keeps the
     plain speed."""
-    lam_max, lam_min, ex, ey = principal_axes(tensor[..., 0], tensor[..., 1], tensor[..., 2])
+    lam_max, lam_min, ex, ey = principal_axes(tensor)
     across = res.u * ex + res.v * ey
     along = res.v * ex - res.u * ey
     ratio = np.maximum(lam_min / np.maximum(lam_max, 1e-9), floor)

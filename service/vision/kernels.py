@@ -663,6 +663,37 @@ def parabola_subpixel(vec: I32, sad: F32, side: F32, settled: NDArray[np.bool_])
 
 
 @numba.njit(cache=True, nogil=True)
+def principal_axes(tensor: F32) -> F32:
+    """(4, rows, cols): lambda_max, lambda_min and the unit eigenvector (ex, ey) of
+    lambda_max of each block's [[sxx, sxy], [sxy, syy]] (``tensor``: rows, cols, 3), (1, 0)
+    where the tensor is isotropic. In float32, as numpy's elementwise expression gives it."""
+    rows, cols = tensor.shape[0], tensor.shape[1]
+    out = np.empty((4, rows, cols), np.float32)
+    zero = np.float32(0.0)
+    half = np.float32(0.5)
+    quarter = np.float32(0.25)
+    tiny = np.float32(1e-9)
+    for r in range(rows):
+        for c in range(cols):
+            sxx, sxy, syy = tensor[r, c, 0], tensor[r, c, 1], tensor[r, c, 2]
+            half_tr = half * (sxx + syy)
+            d = sxx - syy
+            disc = np.sqrt(max(quarter * (d * d) + sxy * sxy, zero))
+            lam_max = half_tr + disc
+            ex, ey = sxy, lam_max - sxx
+            norm = np.hypot(ex, ey)
+            if norm < tiny:
+                ex, ey = np.float32(1.0), zero
+            else:
+                ex, ey = ex / norm, ey / norm
+            out[0, r, c] = lam_max
+            out[1, r, c] = max(half_tr - disc, zero)
+            out[2, r, c] = ex
+            out[3, r, c] = ey
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def block_confidence(
     means: F32, centre: F32, side: F32, frac: F32, texture_sq: float, distinct: float
 ) -> F32:
@@ -1162,6 +1193,7 @@ def warm_up() -> None:
     plane = np.zeros((2, 2), np.float32)
     parabola_subpixel(grid, plane, np.zeros((4, 2, 2), np.float32), plane > 0)
     inside_weight(plane, plane, 4, 8, 8)
+    principal_axes(np.zeros((2, 2, 3), np.float32))
     frac = np.zeros((2, 2), np.float32)
     frac.flags.writeable = False  # as blockflow's memo hands it over
     means = np.zeros((5, 2, 2), np.float32)

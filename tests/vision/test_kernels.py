@@ -238,6 +238,7 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "odd_neighbour",
         "parabola_subpixel",
         "inside_weight",
+        "principal_axes",
         "block_confidence",
         "fill_in",
         "local_change",
