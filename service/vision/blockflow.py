@@ -479,8 +479,7 @@ def rescan(
     n = flow.block_px
     h, w = cur.shape
     cols = flow.u.shape[1]
-    reach = radius + n
-    padded = cv2.copyMakeBorder(prev, reach, reach, reach, reach, cv2.BORDER_REPLICATE)
+    reach = radius + n  # the previous image as if padded this far (its edge replicated)
     # Added to the best match: a perfect one (a flat edge matches perfectly all along itself,
     # up to the rounding of matchTemplate) must still beat the others by the ratios.
     floor = _RESCAN_FLOOR * n * n
@@ -501,7 +500,7 @@ def rescan(
             continue
         if sy + n + 2 * radius > h + 2 * reach:
             continue
-        window = padded[sy : sy + n + 2 * radius, sx : sx + n + 2 * radius]
+        window = _replicated(prev, sy - reach, sx - reach, n + 2 * radius)
         ssd = cv2.matchTemplate(window, cur[y0 : y0 + n, x0 : x0 + n], cv2.TM_SQDIFF)
         _, _, (mx, my), _ = cv2.minMaxLoc(ssd)
         best = float(ssd[my, mx]) + floor
@@ -528,6 +527,17 @@ def rescan(
         if texture is not None:
             weight[r, c] = max(float(weight[r, c]), float(texture[r, c]))
     return replace(flow, u=u, v=v, weight=weight)
+
+
+def _replicated(image: F32, y0: int, x0: int, side: int) -> F32:
+    """The side x side window of ``image`` from (x0, y0), its edge replicated where the
+    window reaches beyond it (a view where it does not)."""
+    h, w = image.shape
+    if y0 >= 0 and x0 >= 0 and y0 + side <= h and x0 + side <= w:
+        return image[y0 : y0 + side, x0 : x0 + side]
+    ys = np.clip(np.arange(y0, y0 + side), 0, h - 1)
+    xs = np.clip(np.arange(x0, x0 + side), 0, w - 1)
+    return np.ascontiguousarray(image[ys[:, None], xs[None, :]])
 
 
 def _parabola(left: float, centre: float, right: float) -> float:
