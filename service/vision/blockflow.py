@@ -332,28 +332,9 @@ def _push_pull(u: F32, v: F32, conf: F32) -> tuple[F32, F32, F32]:
     Also returns the support of that estimate in [0, 1]: near 0 where no neighbourhood, up
     to the whole frame, holds a trusted block.
     """
-    planes = cv2.merge([conf * u, conf * v, conf])
-    pyramid = [planes]
-    while min(pyramid[-1].shape[:2]) > 2:
-        pyramid.append(cv2.pyrDown(pyramid[-1]))
-    est: F32 | None = None
-    support: F32 | None = None
-    for level in reversed(pyramid):
-        wsum = level[..., 2:3]
-        seen = wsum / (wsum + _SUPPORT_TRUST)
-        if est is None or support is None:  # the coarsest: the weighted means
-            est = _f32(level[..., :2] / np.maximum(wsum, 1e-6))
-            support = seen
-            continue
-        size = level.shape[1::-1]
-        up = cv2.resize(est, size, interpolation=cv2.INTER_LINEAR)
-        up_support = cv2.resize(support, size, interpolation=cv2.INTER_LINEAR)[..., None]
-        # trust * local mean + (1 - trust) * coarser estimate, trust = wsum / (wsum + T)
-        est = _f32((level[..., :2] + _FILL_TRUST * up) / (wsum + _FILL_TRUST))
-        support = _f32(seen + (1.0 - seen) * up_support)
-    assert est is not None
-    assert support is not None
-    return est[..., 0], est[..., 1], support[..., 0]
+    planes = np.ascontiguousarray(np.stack([conf * u, conf * v, conf], axis=-1), np.float32)
+    est, support = kernels.push_pull(planes, _FILL_TRUST, _SUPPORT_TRUST)
+    return est[..., 0], est[..., 1], support
 
 
 _FILL_TRUST = 0.05  # mean weight over a neighbourhood at which its own mean counts half

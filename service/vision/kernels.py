@@ -739,6 +739,104 @@ def fill_in(u: F32, v: F32, fu: F32, fv: F32, own: F32, support: F32, gain: floa
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _reflect101(i: int, size: int) -> int:
+    """Any index reflected into [0, size) about the edge pixels (BORDER_REFLECT_101)."""
+    if size == 1:
+        return 0
+    while i < 0 or i >= size:
+        i = -i if i < 0 else 2 * size - 2 - i
+    return i
+
+
+@numba.njit(cache=True, nogil=True)
+def _pyr_down(src: F32) -> F32:
+    """cv2.pyrDown of a (h, w, k) float32 image: the 5 x 5 binomial filter
+    ([1 4 6 4 1] / 16 each way, the edge reflected), every other pixel; (h + 1) // 2 x
+    (w + 1) // 2."""
+    h, w, k = src.shape
+    oh, ow = (h + 1) // 2, (w + 1) // 2
+    taps = (1.0, 4.0, 6.0, 4.0, 1.0)
+    rows = np.empty((h, ow, k), np.float32)
+    for y in range(h):
+        for x in range(ow):
+            for q in range(k):
+                total = 0.0
+                for t in range(5):
+                    total += taps[t] * src[y, _reflect101(2 * x + t - 2, w), q]
+                rows[y, x, q] = total
+    out = np.empty((oh, ow, k), np.float32)
+    for y in range(oh):
+        for x in range(ow):
+            for q in range(k):
+                total = 0.0
+                for t in range(5):
+                    total += taps[t] * rows[_reflect101(2 * y + t - 2, h), x, q]
+                out[y, x, q] = total / 256.0
+    return out
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _linear_tap(d: int, src_n: int, dst_n: int) -> tuple[int, int, float]:
+    """cv2.resize's bilinear sampling along one axis: the source pixels (i, i + 1, clamped)
+    and the weight of the second for destination pixel ``d`` (pixel centres aligned)."""
+    f = (d + 0.5) * (src_n / dst_n) - 0.5
+    i = int(np.floor(f))
+    f -= i
+    if i < 0:
+        i, f = 0, 0.0
+    if i >= src_n - 1:
+        i, f = src_n - 1, 0.0
+    return i, min(i + 1, src_n - 1), f
+
+
+@numba.njit(cache=True, nogil=True)
+def push_pull(planes: F32, fill_trust: float, support_trust: float) -> tuple[F32, F32]:
+    """The confidence-weighted means of a (rows, cols, 3) field of planes (weight * u,
+    weight * v, weight) over a pyramid of ever larger neighbourhoods (cv2.pyrDown's, down to
+    2 pixels), the finest with enough weight winning: from the coarsest level's weighted means
+    up, each level's estimate is (its sums + ``fill_trust`` times the coarser estimate,
+    bilinearly upsampled) / (its weight + ``fill_trust``). Returns the estimate (rows, cols, 2)
+    and its support (rows, cols) in [0, 1], with seen = weight / (weight + ``support_trust``)
+    per level: seen + (1 - seen) times the coarser support."""
+    pyramid = [planes]
+    while min(pyramid[-1].shape[0], pyramid[-1].shape[1]) > 2:
+        pyramid.append(_pyr_down(pyramid[-1]))
+    top = pyramid[-1]
+    h, w = top.shape[0], top.shape[1]
+    est = np.empty((h, w, 2), np.float32)
+    support = np.empty((h, w), np.float32)
+    for y in range(h):
+        for x in range(w):
+            wsum = top[y, x, 2]
+            est[y, x, 0] = top[y, x, 0] / max(wsum, 1e-6)
+            est[y, x, 1] = top[y, x, 1] / max(wsum, 1e-6)
+            support[y, x] = wsum / (wsum + support_trust)
+    for lv in range(len(pyramid) - 2, -1, -1):
+        level = pyramid[lv]
+        fh, fw = level.shape[0], level.shape[1]
+        ch, cw = est.shape[0], est.shape[1]
+        finer = np.empty((fh, fw, 2), np.float32)
+        finer_support = np.empty((fh, fw), np.float32)
+        for y in range(fh):
+            y0, y1, fy = _linear_tap(y, ch, fh)
+            for x in range(fw):
+                x0, x1, fx = _linear_tap(x, cw, fw)
+                wsum = level[y, x, 2]
+                seen = wsum / (wsum + support_trust)
+                for q in range(2):
+                    up = (1.0 - fy) * ((1.0 - fx) * est[y0, x0, q] + fx * est[y0, x1, q]) + fy * (
+                        (1.0 - fx) * est[y1, x0, q] + fx * est[y1, x1, q]
+                    )
+                    finer[y, x, q] = (level[y, x, q] + fill_trust * up) / (wsum + fill_trust)
+                up_s = (1.0 - fy) * ((1.0 - fx) * support[y0, x0] + fx * support[y0, x1]) + fy * (
+                    (1.0 - fx) * support[y1, x0] + fx * support[y1, x1]
+                )
+                finer_support[y, x] = seen + (1.0 - seen) * up_s
+        est, support = finer, finer_support
+    return est, support
+
+
 @numba.njit(cache=True, nogil=True)
 def inside_weight(u: F32, v: F32, n: int, height: int, width: int) -> F32:
     """Per block of the height x width image, the weight of its match by how much of it lies
@@ -1194,6 +1292,7 @@ def warm_up() -> None:
     parabola_subpixel(grid, plane, np.zeros((4, 2, 2), np.float32), plane > 0)
     inside_weight(plane, plane, 4, 8, 8)
     principal_axes(np.zeros((2, 2, 3), np.float32))
+    push_pull(np.zeros((5, 5, 3), np.float32), 0.05, 0.002)
     frac = np.zeros((2, 2), np.float32)
     frac.flags.writeable = False  # as blockflow's memo hands it over
     means = np.zeros((5, 2, 2), np.float32)

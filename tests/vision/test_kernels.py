@@ -239,6 +239,7 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "parabola_subpixel",
         "inside_weight",
         "principal_axes",
+        "push_pull",
         "block_confidence",
         "fill_in",
         "local_change",
@@ -534,3 +535,43 @@ def test_seed_points_are_opencvs_local_maxima_over_the_cells_bars(shape: tuple[i
     got = kernels.seed_points(response, bar, *_cell_maps((gh, gw), (h, w)), edge)
     assert len(expect) > 10
     assert np.array_equal(got, expect)
+
+
+def _push_pull_reference(planes: F32, fill: float, trust: float) -> tuple[F32, F32]:
+    """The push-pull with OpenCV's own pyramid and bilinear resize."""
+    pyramid = [planes]
+    while min(pyramid[-1].shape[:2]) > 2:
+        pyramid.append(np.asarray(cv2.pyrDown(pyramid[-1]), np.float32))
+    wsum = pyramid[-1][..., 2:3]
+    est = pyramid[-1][..., :2] / np.maximum(wsum, 1e-6)
+    support = wsum / (wsum + trust)
+    for level in reversed(pyramid[:-1]):
+        wsum = level[..., 2:3]
+        seen = wsum / (wsum + trust)
+        size = level.shape[1::-1]
+        up = cv2.resize(est, size, interpolation=cv2.INTER_LINEAR)
+        up_support = cv2.resize(support, size, interpolation=cv2.INTER_LINEAR).reshape(wsum.shape)
+        est = (level[..., :2] + fill * up) / (wsum + fill)
+        support = seen + (1.0 - seen) * up_support
+    return np.asarray(est, np.float32), np.asarray(support[..., 0], np.float32)
+
+
+@pytest.mark.parametrize("shape", [(30, 40), (23, 40), (17, 9)])
+def test_push_pull_is_opencvs_pyramid_and_bilinear_fill(shape: tuple[int, int]) -> None:
+    """The compiled push-pull gives what cv2.pyrDown and cv2.resize give (float rounding
+    apart), also on sizes that halve unevenly: a trusted patch fills the untrusted rest, with
+    a support that falls off away from it."""
+    rng = np.random.default_rng(shape[0])
+    rows, cols = shape
+    weight = np.zeros(shape, np.float32)
+    weight[2:6, 3:8] = rng.random((4, 5)).astype(np.float32)
+    u = rng.normal(3.0, 0.5, shape).astype(np.float32)
+    v = rng.normal(-1.0, 0.5, shape).astype(np.float32)
+    planes = np.ascontiguousarray(np.stack([weight * u, weight * v, weight], axis=-1))
+    est, support = kernels.push_pull(planes, 0.05, 0.002)
+    ref_est, ref_support = _push_pull_reference(planes, 0.05, 0.002)
+    assert est.shape == (rows, cols, 2)
+    assert np.abs(est - ref_est).max() < 1e-5
+    assert np.abs(support - ref_support).max() < 1e-5
+    assert support[3, 4] > 0.9
+    assert support[-1, -1] < support[3, 4]
