@@ -1411,11 +1411,20 @@ def seed_points(
     h, w = response.shape
     out = np.empty((64, 2), np.intp)
     k = 0
+    row_bar = np.empty(w, np.uint8)
+    reach = np.empty(w, np.bool_)
+    cell_row = -1
     for y in range(edge, h - edge):
+        if ymap[y] != cell_row:  # the bars along this row of cells, stretched
+            cell_row = ymap[y]
+            for x in range(w):
+                row_bar[x] = bar[cell_row, xmap[x]]
+        for x in range(w):  # a plain compare of two rows: vectorised
+            reach[x] = response[y, x] >= row_bar[x]
         for x in range(edge, w - edge):
-            value = response[y, x]
-            if value < bar[ymap[y], xmap[x]]:
+            if not reach[x]:
                 continue
+            value = response[y, x]
             top = max(
                 response[y - 1, x - 1], response[y - 1, x], response[y - 1, x + 1],
                 response[y, x - 1], response[y, x + 1],
