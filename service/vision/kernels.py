@@ -35,7 +35,7 @@ I32 = NDArray[np.int32]
 FULL = 8
 
 
-@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def _fetch(tile: F32, prev: F32, x: float, y: float, th: int, tw: int) -> None:
     """``prev`` sampled on the unit grid whose first pixel is at (x, y) into the first th x tw
     of ``tile``: bilinear, its edge replicated beyond its border (as OpenCV 5's cv2.remap with
@@ -73,7 +73,7 @@ def _fetch(tile: F32, prev: F32, x: float, y: float, th: int, tw: int) -> None:
             )
 
 
-@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def _sad_at(cur: F32, prev: F32, x0: int, y0: int, ny: int, nx: int, u: int, v: int) -> float:
     """Mean |cur - prev displaced by the integer (u, v)| over a block's ny x nx real pixels."""
     h, w = prev.shape
@@ -91,7 +91,7 @@ def _sad_at(cur: F32, prev: F32, x0: int, y0: int, ny: int, nx: int, u: int, v: 
     return np.float64(total) / (ny * nx)
 
 
-@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def _best_candidate(
     cur: F32,
     prev: F32,
@@ -340,14 +340,10 @@ def search_blocks(
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
-            if nx == FULL and ny == FULL:  # constant sizes: unrolled, vectorised
-                bu, bv, best, su, sv = _search_block(
-                    cur, prev, window, radius, alternatives, (r, c, x0, y0), FULL, FULL
-                )
-            else:
-                bu, bv, best, su, sv = _search_block(
-                    cur, prev, window, radius, alternatives, (r, c, x0, y0), nx, ny
-                )
+            # Variable sizes (the coarsest level's few blocks: constant ones compile twice).
+            bu, bv, best, su, sv = _search_block(
+                cur, prev, window, radius, alternatives, (r, c, x0, y0), nx, ny
+            )
             vec[r, c, 0] = bu
             vec[r, c, 1] = bv
             sad_out[r, c] = best
@@ -395,7 +391,7 @@ def _search_block(
     return bu, bv, best, su, sv
 
 
-@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def _around(
     cur: F32, prev: F32, block: tuple[int, int, int, int], u: int, v: int
 ) -> tuple[float, float, float, float]:
@@ -431,14 +427,10 @@ def diamond_blocks(
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
-            if nx == FULL and ny == FULL:  # constant sizes: unrolled, vectorised
-                bu, bv, sad, around, settled = _diamond_block(
-                    cur, prev, vec, alternatives, (steps, limit), (r, c, x0, y0), FULL, FULL
-                )
-            else:
-                bu, bv, sad, around, settled = _diamond_block(
-                    cur, prev, vec, alternatives, (steps, limit), (r, c, x0, y0), nx, ny
-                )
+            # Variable sizes (the intermediate levels' quarter of the blocks, or fewer).
+            bu, bv, sad, around, settled = _diamond_block(
+                cur, prev, vec, alternatives, (steps, limit), (r, c, x0, y0), nx, ny
+            )
             out[r, c, 0] = bu
             out[r, c, 1] = bv
             sad_out[r, c] = sad
@@ -564,7 +556,7 @@ def _block_means(
     means[4, r, c] = np.float64(gyc) / count
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _reflect(i: int, size: int) -> int:
     """Index ``i`` one step beyond [0, size) reflected about the edge pixel (BORDER_REFLECT_101:
     -1 is 1, size is size - 2); a single pixel stays itself."""
@@ -739,7 +731,7 @@ def fill_in(u: F32, v: F32, fu: F32, fv: F32, own: F32, support: F32, gain: floa
     return out
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _reflect101(i: int, size: int) -> int:
     """Any index reflected into [0, size) about the edge pixels (BORDER_REFLECT_101)."""
     if size == 1:
@@ -776,7 +768,7 @@ def _pyr_down(src: F32) -> F32:
     return out
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _linear_tap(d: int, src_n: int, dst_n: int) -> tuple[int, int, float]:
     """cv2.resize's bilinear sampling along one axis: the source pixels (i, i + 1, clamped)
     and the weight of the second for destination pixel ``d`` (pixel centres aligned)."""
@@ -1108,7 +1100,7 @@ def local_change(
     return log_size, turn
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _flow_mapped(h: NDArray[np.float64], x: float, y: float) -> tuple[float, float]:
     """Where ``h`` maps (x, y), as x minus the flow ``model_flow`` gives there."""
     den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
@@ -1425,17 +1417,15 @@ def seed_points(
             if not reach[x]:
                 continue
             value = response[y, x]
-            top = max(
-                response[y - 1, x - 1], response[y - 1, x], response[y - 1, x + 1],
-                response[y, x - 1], response[y, x + 1],
-                response[y + 1, x - 1], response[y + 1, x], response[y + 1, x + 1],
-            )  # fmt: skip
-            if value < top:
+            highest = True  # the maximum of its 3 x 3 neighbourhood, ties included
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    if response[y + dy, x + dx] > value:
+                        highest = False
+            if not highest:
                 continue
             if k == out.shape[0]:
-                grown = np.empty((2 * k, 2), np.intp)
-                grown[:k] = out
-                out = grown
+                out = np.concatenate((out, np.empty_like(out)))
             out[k, 0] = x
             out[k, 1] = y
             k += 1
