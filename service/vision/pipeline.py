@@ -230,7 +230,7 @@ def _compensated_difference(prev: F32, cur: F32, matrix: F64, scale: float) -> F
         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
         borderMode=cv2.BORDER_REPLICATE,
     )
-    return np.asarray(cv2.absdiff(cur, warped), np.float32)
+    return np.asarray(cv2.absdiff(cur, warped, dst=warped), np.float32)  # in place: less memory
 
 
 def _working_prediction(bf: BlockFlow, matrix: F64, scale: float) -> F32:
