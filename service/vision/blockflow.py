@@ -199,33 +199,8 @@ def _subpixel_from_diamond(
 # --- the finest level: sub-pixel refinement and weights ----------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
-class _Tensor:
-    """Per-block structure tensor (mean of grad grad^T), grey levels^2 per px^2."""
-
-    sxx: F32
-    sxy: F32
-    syy: F32
-
-    @property
-    def lambda_min(self) -> F32:
-        """Smaller eigenvalue: large only where the block has texture in two directions.
-
-        An edge or a corrugated wall has a large gradient but a small lambda_min: its motion
-        along itself is undetermined (the aperture problem), so it must not weigh much.
-        """
-        return _lambda_min(self.sxx, self.sxy, self.syy)
-
-
 _EDGE_ANISOTROPY = 0.25  # lambda_min / lambda_max below which a block's texture is an edge
 _EDGE_MIN_WEIGHT = 0.5  # texture weight on lambda_max an edge needs to join the ego-motion fit
-
-
-def _lambda_min(sxx: F32, sxy: F32, syy: F32) -> F32:
-    """The smaller eigenvalue of [[sxx, sxy], [sxy, syy]], elementwise."""
-    half_tr = 0.5 * (sxx + syy)
-    disc = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy**2, 0.0))
-    return _f32(np.maximum(half_tr - disc, 0.0))
 
 
 def principal_axes(tensor: F32) -> tuple[F32, F32, F32, F32]:
@@ -393,7 +368,9 @@ def _weigh(
 ) -> BlockFlow:
     """Weights of the finest level's vectors, and the fill of the blocks that weigh little.
 
-    Texture: the smaller eigenvalue of the structure tensor (an edge has one large one).
+    Texture: the smaller eigenvalue of the structure tensor, large only where the block has
+    texture in two directions (an edge or a corrugated wall has one large one: its motion
+    along itself is undetermined, the aperture problem, so it must not weigh much).
     Distinctness: how much the SAD rises around the minimum in the least-rising direction (an
     edge only rises across itself); a block with a neighbour one pixel away lower than its own
     vector is no minimum: it weighs nothing."""
@@ -411,7 +388,6 @@ def _weigh(
         inside = np.minimum(_inside_weight(shape, n, u, v), _inside_weight(shape, n, fu, fv))
     else:
         inside = _inside_weight(shape, n, u, v)
-    tensor = _Tensor(means[0], means[1], means[2])
     return BlockFlow(
         u=np.asarray(u, np.float32),
         v=np.asarray(v, np.float32),
@@ -419,7 +395,7 @@ def _weigh(
         sad=np.asarray(centre, np.float32),
         block_px=n,
         shape=shape,
-        tensor=np.stack([tensor.sxx, tensor.sxy, tensor.syy], axis=-1),
+        tensor=np.stack([means[0], means[1], means[2]], axis=-1),
         raw=np.asarray(sub, np.float32) if cfg.fill_below > 0 else None,
     )
 
@@ -468,7 +444,7 @@ def rescan(
     texture = None
     if flow.tensor is not None:
         t = flow.tensor
-        texture = _texture_weight(_lambda_min(t[..., 0], t[..., 1], t[..., 2]), cfg)
+        texture = _texture_weight(principal_axes(t)[1], cfg)
     for k in blocks.tolist():
         r, c = divmod(int(k), cols)
         y0, x0 = r * n, c * n
