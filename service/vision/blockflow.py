@@ -161,15 +161,12 @@ def _odd_neighbour(vec: I32) -> I32:
     return kernels.odd_neighbour(vec)
 
 
-def _fit_offset(minus: F32, centre: F32, plus: F32, method: str) -> F32:
-    """Offset of the true minimum from the centre sample, in [-0.5, 0.5]."""
+def _equiangular_offset(minus: F32, centre: F32, plus: F32) -> F32:
+    """Offset of the true minimum from the centre sample, in [-0.5, 0.5], of a V-shaped SAD
+    (a sharp minimum): the equiangular fit."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        if method == "equiangular":  # SAD is V-shaped around a sharp minimum
-            den = 2.0 * np.maximum(minus - centre, plus - centre)
-            off = np.where(den > 1e-6, (minus - plus) / den, 0.0)
-        else:  # parabola
-            den = minus - 2.0 * centre + plus
-            off = np.where(den > 1e-6, 0.5 * (minus - plus) / den, 0.0)
+        den = 2.0 * np.maximum(minus - centre, plus - centre)
+        off = np.where(den > 1e-6, (minus - plus) / den, 0.0)
     return np.clip(off, -0.5, 0.5).astype(np.float32)
 
 
@@ -186,13 +183,14 @@ def _subpixel_from_diamond(
     vec: I32, sad: F32, side: F32, settled: NDArray[np.bool_], method: str
 ) -> F32:
     """Integer vectors plus the fitted offset of the SAD minimum where the diamond surrounds it
-    (``side``: the SADs around, (4, rows, cols) as +u, -u, +v, -v)."""
+    (``side``: the SADs around, (4, rows, cols) as +u, -u, +v, -v), by ``method``: "parabola"
+    or "equiangular"."""
     if method == "parabola":
         return kernels.parabola_subpixel(vec, sad, side, settled)
     sub = vec.astype(np.float32)
     plus_u, minus_u, plus_v, minus_v = side
-    sub[..., 0] += np.where(settled, _fit_offset(minus_u, sad, plus_u, method), 0.0)
-    sub[..., 1] += np.where(settled, _fit_offset(minus_v, sad, plus_v, method), 0.0)
+    sub[..., 0] += np.where(settled, _equiangular_offset(minus_u, sad, plus_u), 0.0)
+    sub[..., 1] += np.where(settled, _equiangular_offset(minus_v, sad, plus_v), 0.0)
     return sub
 
 

@@ -510,6 +510,16 @@ def block_tensor(cur: F32, n: int, h: int, w: int) -> F32:
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _reflect101(i: int, size: int) -> int:
+    """Any index reflected into [0, size) about the edge pixels (BORDER_REFLECT_101)."""
+    if size == 1:
+        return 0
+    while i < 0 or i >= size:
+        i = -i if i < 0 else 2 * size - 2 - i
+    return i
+
+
 @numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _block_means(
     cur: F32, grad: F32, means: F32, at: tuple[int, int, int, int], nx: int, ny: int
@@ -524,12 +534,12 @@ def _block_means(
     sxx = sxy = syy = gxc = gyc = np.float32(0.0)
     for i in range(ny):
         y = y0 + i
-        up = _reflect(y - 1, hp)
-        down = _reflect(y + 1, hp)
+        up = _reflect101(y - 1, hp)
+        down = _reflect101(y + 1, hp)
         for j in range(nx):
             x = x0 + j
-            left = _reflect(x - 1, wp)
-            right = _reflect(x + 1, wp)
+            left = _reflect101(x - 1, wp)
+            right = _reflect101(x + 1, wp)
             a = eighth * (
                 (cur[up, right] - cur[up, left])
                 + two * (cur[y, right] - cur[y, left])
@@ -554,17 +564,6 @@ def _block_means(
     means[2, r, c] = np.float64(syy) / count
     means[3, r, c] = np.float64(gxc) / count
     means[4, r, c] = np.float64(gyc) / count
-
-
-@numba.njit(cache=True, nogil=True)
-def _reflect(i: int, size: int) -> int:
-    """Index ``i`` one step beyond [0, size) reflected about the edge pixel (BORDER_REFLECT_101:
-    -1 is 1, size is size - 2); a single pixel stays itself."""
-    if i < 0:
-        return min(-i, size - 1)
-    if i >= size:
-        return max(2 * size - 2 - i, 0)
-    return i
 
 
 # --- the block flow between its levels: candidate fields and weights ---------------------------
@@ -655,6 +654,18 @@ def parabola_subpixel(vec: I32, sad: F32, side: F32, settled: NDArray[np.bool_])
 
 
 @numba.njit(cache=True, nogil=True)
+def _eigenvalues(
+    sxx: np.float32, sxy: np.float32, syy: np.float32
+) -> tuple[np.float32, np.float32]:
+    """lambda_max and lambda_min (not below 0) of [[sxx, sxy], [sxy, syy]], in float32."""
+    zero = np.float32(0.0)
+    half_tr = np.float32(0.5) * (sxx + syy)
+    d = sxx - syy
+    disc = np.sqrt(max(np.float32(0.25) * (d * d) + sxy * sxy, zero))
+    return half_tr + disc, max(half_tr - disc, zero)
+
+
+@numba.njit(cache=True, nogil=True)
 def principal_axes(tensor: F32) -> F32:
     """(4, rows, cols): lambda_max, lambda_min and the unit eigenvector (ex, ey) of
     lambda_max of each block's [[sxx, sxy], [sxy, syy]] (``tensor``: rows, cols, 3), (1, 0)
@@ -662,16 +673,11 @@ def principal_axes(tensor: F32) -> F32:
     rows, cols = tensor.shape[0], tensor.shape[1]
     out = np.empty((4, rows, cols), np.float32)
     zero = np.float32(0.0)
-    half = np.float32(0.5)
-    quarter = np.float32(0.25)
     tiny = np.float32(1e-9)
     for r in range(rows):
         for c in range(cols):
             sxx, sxy, syy = tensor[r, c, 0], tensor[r, c, 1], tensor[r, c, 2]
-            half_tr = half * (sxx + syy)
-            d = sxx - syy
-            disc = np.sqrt(max(quarter * (d * d) + sxy * sxy, zero))
-            lam_max = half_tr + disc
+            lam_max, lam_min = _eigenvalues(sxx, sxy, syy)
             ex, ey = sxy, lam_max - sxx
             norm = np.hypot(ex, ey)
             if norm < tiny:
@@ -679,7 +685,7 @@ def principal_axes(tensor: F32) -> F32:
             else:
                 ex, ey = ex / norm, ey / norm
             out[0, r, c] = lam_max
-            out[1, r, c] = max(half_tr - disc, zero)
+            out[1, r, c] = lam_min
             out[2, r, c] = ex
             out[3, r, c] = ey
     return out
@@ -697,16 +703,12 @@ def block_confidence(
     rows, cols = centre.shape
     out = np.empty((rows, cols), np.float32)
     zero = np.float32(0.0)
-    half = np.float32(0.5)
-    quarter = np.float32(0.25)
     floor_t = np.float32(texture_sq)
     floor_d = np.float32(distinct)
     for r in range(rows):
         for c in range(cols):
             sxx, sxy, syy = means[0, r, c], means[1, r, c], means[2, r, c]
-            d = sxx - syy
-            disc = np.sqrt(max(quarter * (d * d) + sxy * sxy, zero))
-            lam = max(half * (sxx + syy) - disc, zero)
+            lam = _eigenvalues(sxx, sxy, syy)[1]
             w_tex = lam / (lam + floor_t)
             lowest = min(side[0, r, c], side[1, r, c], side[2, r, c], side[3, r, c])
             rise = max(lowest - centre[r, c], zero)
@@ -729,16 +731,6 @@ def fill_in(u: F32, v: F32, fu: F32, fv: F32, own: F32, support: F32, gain: floa
             out[0, r, c] = fu[r, c] + keep * (u[r, c] - fu[r, c])
             out[1, r, c] = fv[r, c] + keep * (v[r, c] - fv[r, c])
     return out
-
-
-@numba.njit(cache=True, nogil=True)
-def _reflect101(i: int, size: int) -> int:
-    """Any index reflected into [0, size) about the edge pixels (BORDER_REFLECT_101)."""
-    if size == 1:
-        return 0
-    while i < 0 or i >= size:
-        i = -i if i < 0 else 2 * size - 2 - i
-    return i
 
 
 @numba.njit(cache=True, nogil=True)
