@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from service.config import Config, DetectConfig, VisionConfig, load_config
 from service.decision.geometry import CameraModel
-from service.messages import FlowField, Tracks
+from service.messages import Tracks
 from service.runtime import set_up_frame_path
 from service.vision.pipeline import FlowEstimator, Perceiver, Perception
 
@@ -102,6 +102,8 @@ class Tally:
     per_object: dict[str, list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
     # Counted truths not reported, by why (MISS_KINDS), where the frame's perception was given.
     misses: dict[str, int] = field(default_factory=lambda: dict.fromkeys(MISS_KINDS, 0))
+    # Reported tracks by the cue of their detection this frame, where the perception was given.
+    cues: dict[str, int] = field(default_factory=lambda: defaultdict(int))
 
     def add(self, other: Tally) -> None:
         self.frames += other.frames
@@ -114,6 +116,8 @@ class Tally:
             self.per_object[key][1] += d
         for kind, n in other.misses.items():
             self.misses[kind] += n
+        for cue, n in other.cues.items():
+            self.cues[cue] += n
 
     def summary(self) -> dict[str, Any]:
         objects = [d / n for n, d in self.per_object.values() if n > 0]
@@ -127,6 +131,7 @@ class Tally:
             "false_alarms": self.false_alarms,
             "unlabelled_frames": self.unlabelled,
             "misses": dict(self.misses),
+            "reported_by_cue": dict(sorted(self.cues.items())),
         }
 
 
@@ -176,6 +181,10 @@ def score_frame(
             elif perception is not None:
                 tally.misses[miss_kind(truth.bbox, perception)] += 1
     tally.false_alarms += len(reported) - len(matched_reports)
+    if perception is not None:
+        for t in perception.tracks.tracks:
+            if t.confirmed and t.last_detection is not None:
+                tally.cues[t.last_detection.cue] += 1
 
 
 def miss_kind(truth: Box, perception: Perception) -> str:
@@ -353,8 +362,9 @@ def real_sequences(data_dir: Path = REAL_DIR) -> list[EvalSequence]:
 class SequenceResult:
     name: str
     group: str
-    flows: list[FlowField]
-    truths: list[tuple[TruthObject, ...] | None]
+    frames: int
+    tally: Tally  # the configuration's own perception
+    variants: list[Tally]  # the same flow fields perceived with each variant configuration
     flow_s: float
     perceive_s: float
     samples: list[Sample]
@@ -384,8 +394,18 @@ def _kind(reported: Sequence[Box], truths: Sequence[TruthObject] | None) -> str 
     return None
 
 
-def run_sequence(seq: EvalSequence, vision: VisionConfig, keep_samples: int = 0) -> SequenceResult:
-    """Run flow and perception over a sequence, keeping the flow fields for the K sweep.
+def run_sequence(
+    seq: EvalSequence,
+    vision: VisionConfig,
+    keep_samples: int = 0,
+    variants: Sequence[VisionConfig] = (),
+) -> SequenceResult:
+    """Run flow and perception over a sequence and score every frame.
+
+    Each of the ``variants`` (the K sweep) perceives the same flow fields in step with the
+    configuration's own perceiver, untimed: no frame's fields outlive it, so the timed steps
+    run in the memory the service's would (each frame's arrays freed for the next), not in
+    fresh pages for every frame of a kept sequence.
 
     With ``keep_samples``, up to that many frames of each kind are kept for looking at: every
     30th frame, frames with a false alarm, frames with a missed object (the first of each run
@@ -393,12 +413,13 @@ def run_sequence(seq: EvalSequence, vision: VisionConfig, keep_samples: int = 0)
     """
     flow_est = FlowEstimator(vision, seq.camera)
     perceiver = Perceiver(vision, seq.fps, seq.camera)
-    flows: list[FlowField] = []
-    truths: list[tuple[TruthObject, ...] | None] = []
+    others = [Perceiver(v, seq.fps, seq.camera) for v in variants]
+    tally, tallies = Tally(), [Tally() for _ in variants]
     samples: list[Sample] = []
     kept: dict[str, int] = defaultdict(int)
     last_kind: str | None = None
     flow_s = perceive_s = 0.0
+    frames = 0
     for i, frame in enumerate(seq.frames):
         t0 = time.perf_counter()
         fl = flow_est.step(frame.image, i, i / seq.fps)
@@ -407,28 +428,22 @@ def run_sequence(seq: EvalSequence, vision: VisionConfig, keep_samples: int = 0)
         t2 = time.perf_counter()
         flow_s += t1 - t0
         perceive_s += t2 - t1
-        flows.append(fl)  # with its ego-motion and compensated difference: the sweep reruns
-        truths.append(frame.truths)
+        frames += 1
+        reported = reported_boxes(result.tracks)
+        score_frame(reported, frame.truths, tally, result)
+        for other, t in zip(others, tallies, strict=True):
+            seen = other.step(fl)
+            score_frame(reported_boxes(seen.tracks), frame.truths, t, seen)
         if not keep_samples:
             continue
-        kind = _kind(reported_boxes(result.tracks), frame.truths)
+        kind = _kind(reported, frame.truths)
         if kind is None and i % 30 == 29:
             kind = "frame"
         if kind is not None and kind != last_kind and kept[kind] < keep_samples:
             kept[kind] += 1
             samples.append(Sample(kind, i, frame.image, result.tracks, frame.truths))
         last_kind = kind
-    return SequenceResult(seq.name, seq.group, flows, truths, flow_s, perceive_s, samples)
-
-
-def score(result: SequenceResult, vision: VisionConfig, fps: float) -> Tally:
-    """Perception over the stored flow fields with this configuration (the K sweep reruns it)."""
-    perceiver = Perceiver(vision, fps)
-    tally = Tally()
-    for fl, truths in zip(result.flows, result.truths, strict=True):
-        perception = perceiver.step(fl)
-        score_frame(reported_boxes(perception.tracks), truths, tally, perception)
-    return tally
+    return SequenceResult(seq.name, seq.group, frames, tally, tallies, flow_s, perceive_s, samples)
 
 
 def with_k(vision: VisionConfig, k: float) -> VisionConfig:
@@ -452,17 +467,18 @@ def evaluate(
     samples: list[tuple[str, Sample]] = []
     by_sequence: dict[str, dict[str, Any]] = {}
     for seq in tqdm(sequences, desc="sequences", disable=not progress, file=sys.stderr):
-        res = run_sequence(seq, cfg.vision, keep_samples)
-        tally = score(res, cfg.vision, seq.fps)
-        groups[res.group].add(tally)
-        total.add(tally)
-        for k in sweep:
-            roc[k].add(score(res, with_k(cfg.vision, k), seq.fps))
-        frames += len(res.flows)
+        res = run_sequence(
+            seq, cfg.vision, keep_samples, variants=[with_k(cfg.vision, k) for k in sweep]
+        )
+        groups[res.group].add(res.tally)
+        total.add(res.tally)
+        for k, tally in zip(sweep, res.variants, strict=True):
+            roc[k].add(tally)
+        frames += res.frames
         flow_s += res.flow_s
         perceive_s += res.perceive_s
         samples += [(res.name, smp) for smp in res.samples]
-        by_sequence[res.name] = {"group": res.group, **tally.summary()}
+        by_sequence[res.name] = {"group": res.group, **res.tally.summary()}
     ms = 1000.0 * (flow_s + perceive_s) / max(frames, 1)
     out = total.summary()
     out.update(

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 from service.config import DetectConfig
 from service.messages import Detection
+from service.vision import kernels
 from service.vision.detect import Change
 from service.vision.numeric import median, percentile
 
@@ -172,34 +173,24 @@ def _extent(
 ) -> tuple[tuple[int, int, int, int], tuple[float, float], float] | _Overflow | None:
     """(box, centre, size) in window pixels of the object ``diff`` shows (how far each pixel
     is from the background, whose spread is ``spread``); ``_OVERFLOW`` when it reaches a side
-    of the window where the frame goes on; None when nothing reliable comes out."""
-    mask = (diff > max(cfg.extent_k_spread * spread, cfg.extent_min_contrast)).astype(np.uint8)
-    count, labels_mat = cv2.connectedComponents(mask, connectivity=8)
-    labels = np.asarray(labels_mat, np.intp)
-    # The object: the components that reach into the detection's own blocks.
-    keep = np.bincount(labels[win.core].ravel(), minlength=count) > 0
-    keep[0] = False  # the background
-    if not keep.any():
+    of the window where the frame goes on; None when nothing reliable comes out (one compiled
+    pass: ``kernels.object_extent``)."""
+    rows, cols = win.core
+    status, box, cx, cy, size = kernels.object_extent(
+        np.ascontiguousarray(diff, np.float32),
+        np.array([rows.start, rows.stop, cols.start, cols.stop], np.int64),
+        max(cfg.extent_k_spread * spread, cfg.extent_min_contrast),
+        spread,
+        np.array(win.open_sides, np.bool_),
+        _MAX_SPREAD_RATIO,
+        _CONTRAST_PERCENTILE,
+    )
+    if status == 0:
         return None
-    selected = keep[labels]
-    sx, sy, sw, sh = cv2.boundingRect(selected.astype(np.uint8))
-    touching = (sx == 0, sy == 0, sx + sw == diff.shape[1], sy + sh == diff.shape[0])
-    contrast = percentile(diff[selected], _CONTRAST_PERCENTILE)
-    if spread > _MAX_SPREAD_RATIO * contrast:
-        return None  # a textured background
-    if any(touching):
-        # Past the window: where the frame goes on, a larger window may take it in.
-        open_touch = any(t and o for t, o in zip(touching, win.open_sides, strict=True))
-        return _OVERFLOW if open_touch else None
-    # Partial pixels at the object's edge: dilate by one and count each by its contrast.
-    edge = cv2.dilate(selected.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    cover = np.where(edge, np.clip(diff / contrast, 0.0, 1.0), 0.0)
-    area = float(cover.sum())
-    if area < 1.0:
-        return None
-    rows, cols = np.indices(diff.shape)
-    center = (float((cover * cols).sum() / area), float((cover * rows).sum() / area))
-    return (sx, sy, sw, sh), center, math.sqrt(area)
+    if status == 1:
+        return _OVERFLOW
+    bx, by, bw, bh = (int(v) for v in box)
+    return (bx, by, bw, bh), (cx, cy), size
 
 
 def _grown_is_object(

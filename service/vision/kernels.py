@@ -1293,6 +1293,9 @@ def warm_up() -> None:
     seeds = np.array([[0, 4, 4]], np.int64)
     spot_params = (3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
     grow_seeds((spots, spots), (spots, spots), seeds, np.ones(1), 1, spot_params)
+    window = np.zeros((9, 9), np.float32)
+    core = np.array([3, 6, 3, 6], np.int64)
+    object_extent(window, core, 1.0, 0.5, np.ones(4, np.bool_), 0.35, 90.0)
 
 
 # --- the appearance cue: how a watched spot's size grows ------------------------------------
@@ -1627,3 +1630,122 @@ def grow_seeds(
         measures[found, 3], measures[found, 4] = span, contrast
         found += 1
     return index[:found], boxes[:found], measures[:found]
+
+
+# --- the extent of a detection: its own pixels in a window ------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def _percentile_f32(values: F32, q: float) -> np.float32:
+    """numpy's default (linear) percentile of a non-empty float32 array, in float32 as numpy
+    interpolates it (``numeric.percentile``), to the bit: NaN-free input."""
+    n = values.size
+    virtual = (n - 1) * (q / 100.0)
+    if virtual >= n - 1:
+        return values.max()
+    below = min(int(np.floor(virtual)), n - 1)
+    part = np.partition(values, below)  # a selection, not a sort: O(n)
+    a = part[below]
+    b = part[below + 1 :].min()  # the next in order (below < n - 1 here)
+    t = virtual - below
+    step = np.float32(b - a)
+    if t >= 0.5:
+        return np.float32(b - np.float32(step * np.float32(1.0 - t)))
+    return np.float32(a + np.float32(step * np.float32(t)))
+
+
+@numba.njit(cache=True, nogil=True)
+def object_extent(
+    diff: F32,
+    core: NDArray[np.int64],
+    bar: float,
+    spread: float,
+    open_sides: NDArray[np.bool_],
+    max_spread_ratio: float,
+    contrast_q: float,
+) -> tuple[int, NDArray[np.int64], float, float, float]:
+    """The object a window's ``diff`` (how far each pixel is from the background) shows: the
+    8-connected components of the pixels above ``bar`` that reach into the ``core`` (rows
+    core[0]:core[1], columns core[2]:core[3]: the detection's own blocks).
+
+    (status, box (x, y, w, h), centre x, centre y, size) in window pixels. Status 0: nothing
+    reliable (no such pixel; the background's ``spread`` above ``max_spread_ratio`` of the
+    object's contrast, its pixels' ``contrast_q`` percentile: texture; it runs past a side
+    of the window at the frame's edge); 1: it runs past an ``open_sides`` side (left, top,
+    right, bottom) of the window, where a larger one may take it in; 2: found. Its size is the
+    square root of its area with partial pixels (the component dilated by one, each pixel
+    counted by its diff over the contrast, up to one), the centre that area's centroid."""
+    h, w = diff.shape
+    above = np.float32(bar)  # as numpy compares a float32 array with a Python float
+    box = np.zeros(4, np.int64)
+    # The pixels above the bar (1; 2 once taken), with a border of none: no bounds to check.
+    stride = w + 2
+    mark = np.zeros((h + 2) * stride, np.uint8)
+    for y in range(h):
+        row = (y + 1) * stride + 1
+        for x in range(w):
+            mark[row + x] = diff[y, x] > above
+    stack = np.empty(h * w, np.int64)
+    top = 0
+    for y in range(core[0], core[1]):
+        row = (y + 1) * stride + 1
+        for x in range(core[2], core[3]):
+            if mark[row + x] == 1:
+                mark[row + x] = 2
+                stack[top] = row + x
+                top += 1
+    if top == 0:
+        return 0, box, 0.0, 0.0, 0.0
+    steps = (-stride - 1, -stride, -stride + 1, -1, 1, stride - 1, stride, stride + 1)
+    x0, y0, x1, y1 = w, h, -1, -1
+    count = 0
+    while top > 0:  # the components through the core, 8-connected
+        top -= 1
+        p = stack[top]
+        y, x = p // stride - 1, p % stride - 1
+        count += 1
+        x0, x1, y0, y1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y)
+        for step in steps:
+            q = p + step
+            if mark[q] == 1:
+                mark[q] = 2
+                stack[top] = q
+                top += 1
+    box[0], box[1], box[2], box[3] = x0, y0, x1 - x0 + 1, y1 - y0 + 1
+    values = np.empty(count, np.float32)
+    k = 0
+    for y in range(y0, y1 + 1):
+        row = (y + 1) * stride + 1
+        for x in range(x0, x1 + 1):
+            if mark[row + x] == 2:
+                values[k] = diff[y, x]
+                k += 1
+    contrast = _percentile_f32(values, contrast_q)
+    if spread > max_spread_ratio * contrast:
+        return 0, box, 0.0, 0.0, 0.0  # a textured background
+    touching = (x0 == 0, y0 == 0, x1 == w - 1, y1 == h - 1)
+    if touching[0] or touching[1] or touching[2] or touching[3]:
+        for side in range(4):
+            if touching[side] and open_sides[side]:
+                return 1, box, 0.0, 0.0, 0.0
+        return 0, box, 0.0, 0.0, 0.0
+    # Partial pixels at the object's edge: the component dilated by one (inside the window:
+    # it touches no side), each pixel counted by its contrast.
+    area = sx = sy = 0.0
+    for y in range(y0 - 1, y1 + 2):
+        row = (y + 1) * stride + 1
+        for x in range(x0 - 1, x1 + 2):
+            near = False
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    if mark[row + dy * stride + x + dx] == 2:
+                        near = True
+            if not near:
+                continue
+            cover = min(max(np.float32(diff[y, x] / contrast), np.float32(0.0)), np.float32(1.0))
+            area += cover
+            sx += cover * x
+            sy += cover * y
+    if area < 1.0:
+        return 0, box, 0.0, 0.0, 0.0
+    return 2, box, sx / area, sy / area, np.sqrt(area)

@@ -10,7 +10,7 @@ import pytest
 
 from service.config import Config
 from service.messages import Detection, Detections, EgoMotion, Tracks
-from service.vision.pipeline import Perceiver, Perception
+from service.vision.pipeline import Perception
 from tools import evaluate as ev
 
 KEYS = {"pd_frame", "pd_object", "fa_per_frame", "fps", "ms_per_frame", "frames", "by_motion"}
@@ -180,16 +180,10 @@ def test_a_tracks_presence_in_the_difference_keeps_slow_objects_over_ground_repo
     on = Config().vision
     assert on.detect.presence_ratio > 0
     off = on.model_copy(update={"detect": on.detect.model_copy(update={"presence_ratio": 0.0})})
-    result = ev.run_sequence(seq, on)  # the flow step is the same either way
-    with_cue, without = ev.score(result, on, seq.fps), ev.score(result, off, seq.fps)
+    result = ev.run_sequence(seq, on, variants=[off])  # the flow step is the same either way
+    with_cue, (without,) = result.tally, result.variants
     assert with_cue.counted == without.counted > 200
     assert with_cue.detected >= without.detected + 0.1 * with_cue.counted
     assert with_cue.false_alarms <= without.false_alarms + 1
-    perceiver = Perceiver(on, seq.fps)
-    cues = {
-        t.last_detection.cue
-        for fl in result.flows
-        for t in perceiver.step(fl).tracks.tracks
-        if t.confirmed and t.last_detection is not None
-    }
-    assert "change" in cues
+    assert with_cue.cues["change"] > 0
+    assert without.cues["change"] == 0

@@ -575,3 +575,73 @@ def test_push_pull_is_opencvs_pyramid_and_bilinear_fill(shape: tuple[int, int]) 
     assert np.abs(support - ref_support).max() < 1e-5
     assert support[3, 4] > 0.9
     assert support[-1, -1] < support[3, 4]
+
+
+def _extent_reference(
+    diff: F32, core: tuple[slice, slice], bar: float, spread: float, open_sides: tuple[bool, ...]
+) -> tuple[int, tuple[int, int, int, int] | None, tuple[float, float, float] | None]:
+    """The object's extent with OpenCV's connected components, bounding rect and dilation and
+    numpy's percentile: (status, box, (centre x, centre y, size))."""
+    mask = (diff > bar).astype(np.uint8)
+    count, labels = cv2.connectedComponents(mask, connectivity=8)
+    keep = np.bincount(labels[core].ravel(), minlength=count) > 0
+    keep[0] = False
+    if not keep.any():
+        return 0, None, None
+    selected = keep[labels]
+    sx, sy, sw, sh = cv2.boundingRect(selected.astype(np.uint8))
+    box = (sx, sy, sw, sh)
+    touching = (sx == 0, sy == 0, sx + sw == diff.shape[1], sy + sh == diff.shape[0])
+    contrast = float(np.percentile(diff[selected], 90.0))
+    if spread > 0.35 * contrast:
+        return 0, box, None
+    if any(touching):
+        return (
+            (1 if any(t and o for t, o in zip(touching, open_sides, strict=True)) else 0),
+            box,
+            None,
+        )
+    edge = cv2.dilate(selected.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    cover = np.where(edge, np.clip(diff / contrast, 0.0, 1.0), 0.0).astype(np.float64)
+    area = float(cover.sum())
+    if area < 1.0:
+        return 0, box, None
+    rows, cols = np.indices(diff.shape)
+    centre = (float((cover * cols).sum() / area), float((cover * rows).sum() / area))
+    return 2, box, (*centre, float(np.sqrt(area)))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_object_extent_is_opencvs_components_and_numpys_percentile(seed: int) -> None:
+    """The compiled extent of a window's object gives what OpenCV's connected components,
+    bounding rect and dilation and numpy's percentile give: the components through the core
+    only (a second blob beside it is not the object), overflow only on an open side, nothing
+    over texture; the centre and size to float rounding."""
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(24, 80)), int(rng.integers(24, 80))
+    ys, xs = np.indices((h, w))
+    diff = rng.normal(0.0, 1.5, (h, w)).astype(np.float32)
+    cy, cx, r = h / 2 + rng.normal(0, 3), w / 2 + rng.normal(0, 3), rng.uniform(2, 0.6 * min(h, w))
+    diff += (40.0 * np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * (r / 2) ** 2))).astype(
+        np.float32
+    )
+    diff[2:6, 2:6] += 30.0  # a blob away from the core
+    diff = np.abs(diff)
+    core = (slice(h // 2 - 4, h // 2 + 4), slice(w // 2 - 4, w // 2 + 4))
+    open_sides = tuple(bool(b) for b in rng.integers(0, 2, 4))
+    for bar, spread in ((6.0, 1.0), (2.0, 1.0), (6.0, 20.0), (1e6, 1.0)):
+        status, box, found = _extent_reference(diff, core, bar, spread, open_sides)
+        got = kernels.object_extent(
+            diff,
+            np.array([core[0].start, core[0].stop, core[1].start, core[1].stop], np.int64),
+            bar,
+            spread,
+            np.array(open_sides, np.bool_),
+            0.35,
+            90.0,
+        )
+        assert got[0] == status, (bar, spread)
+        if box is not None and status:
+            assert tuple(int(v) for v in got[1]) == box
+        if found is not None:
+            assert np.allclose(got[2:], found, rtol=1e-5, atol=1e-5)
