@@ -48,8 +48,8 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -249,9 +249,9 @@ def _grow_params(
 # --------------------------------------------------------------------------- candidate tracks
 
 
-@dataclass(frozen=True, slots=True)
-class _Watch:
-    """One candidate watched over frames."""
+class _Watch(NamedTuple):
+    """One candidate watched over frames (a named tuple, not a frozen dataclass: as immutable,
+    and a dozen are rebuilt each frame, at a fifth of the cost; it never leaves this module)."""
 
     watch_id: int
     center: tuple[float, float]
@@ -308,22 +308,14 @@ def _show_themselves(ws: list[_Watch], cfg: AppearanceConfig, fps: float) -> lis
     rows = np.zeros((len(ws), width, 3))
     for i, w in enumerate(ws):
         rows[i, : len(w.samples)] = w.samples
-    frame, log_span, background = (np.ascontiguousarray(rows[..., k]) for k in range(3))
-    against_ego = log_span - background
-    first = np.zeros_like(n)
-    s_img, t_img = kernels.line_fits(frame, log_span, first, n)
-    s_ego, t_ego = kernels.line_fits(frame, against_ego, first, n)
-    ego_slower = (s_ego < s_img) | ((s_ego == s_img) & (t_ego < t_img))
-    slope = np.where(ego_slower, s_ego, s_img)
-    tstat = np.where(ego_slower, t_ego, t_img)
-    looms = (slope * fps >= cfg.min_growth_per_s) & (tstat >= cfg.min_growth_t)
-    # Looming goes on: the recent half of the samples grows too, by _RECENT_GROWTH of the
-    # rate at least. A size that stepped up once (a far spot on the horizon merging with its
-    # neighbour) and holds fits a rising line as well, until the step leaves the window.
-    judged = np.ascontiguousarray(np.where(ego_slower[:, None], against_ego, log_span))
-    half = n // 2
-    recent, _ = kernels.line_fits(frame, judged, n - half, half)
-    looms &= recent * fps >= _RECENT_GROWTH * cfg.min_growth_per_s
+    looms = kernels.looming(
+        rows,
+        n,
+        float(fps),
+        cfg.min_growth_per_s,
+        cfg.min_growth_t,
+        _RECENT_GROWTH * cfg.min_growth_per_s,
+    )
     out = []
     for w, loom in zip(ws, looms.tolist(), strict=True):
         drift = min(math.dist(w.center, w.anchor), math.dist(w.center, w.origin))
@@ -347,17 +339,15 @@ def watch(
     the optical axis meets the frame (its centre), about which the camera rolls."""
     fwd = _forward(ego)
     olds = state.watches
-    if olds:
-        centers = np.array([w.center for w in olds], np.float64)
-        carried = _apply(fwd, centers)
-        anchors = _apply(fwd, np.array([w.anchor for w in olds], np.float64))
-        grow, _ = _local(fwd, centers)
-    else:
-        carried = anchors = np.zeros((0, 2))
-        grow = np.zeros(0)
+    k = len(olds)
+    # The centres, the optical axis and the anchors: carried and measured in one call each.
+    points = np.array([*(w.center for w in olds), axis_px, *(w.anchor for w in olds)], np.float64)
+    moved = _apply(fwd, points)
+    carried, anchors = moved[:k], moved[k + 1 :]
+    grow, turn = _local(fwd, points[: k + 1])
     # The camera's roll: the turn at the image's centre (off it, forward flight over the
     # ground shears the background, which reads as a turn).
-    roll = float(_local(fwd, np.array([axis_px], np.float64))[1][0])
+    roll = float(turn[k])
     pred = carried + np.array([w.velocity for w in olds], np.float64).reshape(-1, 2)
     matched: dict[int, int] = {}
     if olds and candidates:
@@ -376,8 +366,7 @@ def watch(
         if wi not in matched:  # and unseen
             if old.misses + 1 <= cfg.max_misses:
                 out.append(
-                    replace(
-                        old,
+                    old._replace(
                         center=(float(pred[wi, 0]), float(pred[wi, 1])),
                         anchor=anchor,
                         frames=frames,
@@ -398,17 +387,16 @@ def watch(
             # A spot that was a detection stays one for up to ``hold_frames`` sightings, until
             # it can be judged again: the turn is often our own sidestep from it, and it must
             # not vanish from the threat assessment then.
-            fresh = replace(_first_sighting(old.watch_id, c), held=max(old.held - 1, 0))
+            fresh = _first_sighting(old.watch_id, c)._replace(held=max(old.held - 1, 0))
             out.append(fresh)
             if fresh.held > 0:
-                slots.append(_detection(replace(fresh, velocity=old.velocity)))
+                slots.append(_detection(fresh._replace(velocity=old.velocity)))
             continue
         vx, vy = c.center_px[0] - carried[wi, 0], c.center_px[1] - carried[wi, 1]
         sample = (frames, math.log(c.span_px), background_log)
         slots.append(len(out))
         out.append(
-            replace(
-                old,
+            old._replace(
                 center=c.center_px,
                 anchor=anchor,
                 frames=frames,
@@ -433,7 +421,7 @@ def watch(
             held = max(seen.held - 1, 0)
         else:  # judged again, and no longer looming or drifting
             held = 0
-        out[i] = replace(seen, streak=streak, held=held)
+        out[i] = seen._replace(streak=streak, held=held)
     detections: list[Detection] = []
     for k in slots:
         if not isinstance(k, int):

@@ -1264,8 +1264,7 @@ def warm_up() -> None:
     picks.flags.writeable = False  # as egomotion's memo hands them over
     three_point_affines(pts, pts, pts, pts, picks, 1e-4)
     spread_score(np.zeros((2, 9), np.bool_), np.arange(9, dtype=np.intp), 3, 3, 2)
-    rows = np.zeros((2, 5), np.float64)
-    line_fits(rows, rows, np.zeros(2, np.int64), np.full(2, 5, np.int64))
+    looming(np.zeros((2, 5, 3), np.float64), np.full(2, 5, np.int64), 30.0, 0.1, 2.0, 0.025)
     model_flow_grid(np.eye(3), pts, pts)
     local_change(np.eye(3), np.zeros((2, 2), np.float64))
     grid = np.zeros((2, 2, 2), np.int32)
@@ -1302,44 +1301,69 @@ def warm_up() -> None:
 
 
 @numba.njit(cache=True, nogil=True)
-def line_fits(
-    t: NDArray[np.float64],
-    v: NDArray[np.float64],
-    start: NDArray[np.int64],
+def _line_fit(
+    t: NDArray[np.float64], v: NDArray[np.float64], a: int, n: int
+) -> tuple[float, float]:
+    """The least-squares slope of ``v`` over ``t`` (1-D) over the ``n`` entries from ``a``, and
+    its t-statistic; 0, 0 for fewer than four entries or no spread in t."""
+    if n < 4:
+        return 0.0, 0.0
+    mt = mv = 0.0
+    for i in range(a, a + n):
+        mt += t[i]
+        mv += v[i]
+    mt /= n
+    mv /= n
+    stt = stv = 0.0
+    for i in range(a, a + n):
+        stt += (t[i] - mt) * (t[i] - mt)
+        stv += (t[i] - mt) * (v[i] - mv)
+    if not stt > 0.0:
+        return 0.0, 0.0
+    b = stv / stt
+    sse = 0.0
+    for i in range(a, a + n):
+        e = (v[i] - mv) - b * (t[i] - mt)
+        sse += e * e
+    se = np.sqrt(max(sse, 1e-12) / max(n - 2, 1) / stt)
+    return b, b / se
+
+
+@numba.njit(cache=True, nogil=True)
+def looming(
+    samples: NDArray[np.float64],
     count: NDArray[np.int64],
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Per row of ``t`` and ``v`` (k, width), the least-squares slope of v over t and its
-    t-statistic, over the ``count`` entries from ``start``; 0, 0 for fewer than four entries
-    or no spread in t."""
-    k = t.shape[0]
-    slope = np.zeros(k, np.float64)
-    tstat = np.zeros(k, np.float64)
+    fps: float,
+    min_growth_per_s: float,
+    min_growth_t: float,
+    recent_growth_per_s: float,
+) -> NDArray[np.bool_]:
+    """Per watched spot (``samples``: k x width x (frame, log span, the background's log
+    expansion), the first ``count`` of each row), whether it looms: its log span grows over
+    the frames by ``min_growth_per_s`` (at ``fps``) with a t-statistic of ``min_growth_t``,
+    against the image and against the background alike (the slower of the two fits counts),
+    and the recent half of that series grows by ``recent_growth_per_s`` at least (a size that
+    stepped up once and holds, a far spot on the horizon merging with its neighbour, fits a
+    rising line as well until the step leaves the window; its recent half is flat)."""
+    k, width = samples.shape[0], samples.shape[1]
+    out = np.zeros(k, np.bool_)
+    frame, span, against = np.empty(width), np.empty(width), np.empty(width)
     for r in range(k):
         n = count[r]
-        if n < 4:
+        for i in range(n):
+            frame[i] = samples[r, i, 0]
+            span[i] = samples[r, i, 1]
+            against[i] = samples[r, i, 1] - samples[r, i, 2]
+        s_img, t_img = _line_fit(frame, span, 0, n)
+        s_ego, t_ego = _line_fit(frame, against, 0, n)
+        ego_slower = s_ego < s_img or (s_ego == s_img and t_ego < t_img)
+        slope, tstat = (s_ego, t_ego) if ego_slower else (s_img, t_img)
+        if not (slope * fps >= min_growth_per_s and tstat >= min_growth_t):
             continue
-        a = start[r]
-        mt = mv = 0.0
-        for i in range(a, a + n):
-            mt += t[r, i]
-            mv += v[r, i]
-        mt /= n
-        mv /= n
-        stt = stv = 0.0
-        for i in range(a, a + n):
-            stt += (t[r, i] - mt) * (t[r, i] - mt)
-            stv += (t[r, i] - mt) * (v[r, i] - mv)
-        if not stt > 0.0:
-            continue
-        b = stv / stt
-        sse = 0.0
-        for i in range(a, a + n):
-            e = (v[r, i] - mv) - b * (t[r, i] - mt)
-            sse += e * e
-        se = np.sqrt(max(sse, 1e-12) / max(n - 2, 1) / stt)
-        slope[r] = b
-        tstat[r] = b / se
-    return slope, tstat
+        half = n // 2
+        recent, _ = _line_fit(frame, against if ego_slower else span, n - half, half)
+        out[r] = recent * fps >= recent_growth_per_s
+    return out
 
 
 # --- the change around a block --------------------------------------------------------------

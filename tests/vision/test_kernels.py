@@ -7,12 +7,14 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.config import AppearanceConfig, EgoMotionConfig, FlowConfig
+from service.config import AppearanceConfig, DetectConfig, EgoMotionConfig, FlowConfig
+from service.messages import Detection
 from service.vision import kernels
 from service.vision.appearance import WatchState, _cell_maps, find_candidates, watch
 from service.vision.blockflow import block_flow
 from service.vision.detect import Change, change_ratio
 from service.vision.egomotion import fit_egomotion, predict
+from service.vision.extent import refine_extent
 
 F32 = NDArray[np.float32]
 I32 = NDArray[np.int32]
@@ -243,7 +245,8 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "block_confidence",
         "fill_in",
         "local_change",
-        "line_fits",
+        "looming",
+        "object_extent",
     )
     compiled = {name: len(getattr(kernels, name).signatures) for name in names}
     prev, cur = _image(60, 84, seed=12), _image(60, 84, seed=13)
@@ -256,6 +259,8 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
     state, _ = watch(WatchState(), spots, AppearanceConfig(), axis_px=(80.0, 60.0))
     state, _ = watch(state, spots, AppearanceConfig(), axis_px=(80.0, 60.0))  # seen again
     assert state.watches[0].frames == 1
+    det = Detection((72, 56, 16, 16), (80.0, 60.0), (1.0, 0.0), 0.0, 1, 2.0)
+    assert refine_extent(det, sky, 16, DetectConfig()).size_px < 8  # its own pixels
     xs, ys = np.arange(8, 320, 16, dtype=np.float32), np.arange(8, 240, 16, dtype=np.float32)
     u = np.full((len(ys), len(xs)), 1.5, np.float32)
     weight = np.ones_like(u)
