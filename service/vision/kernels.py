@@ -1093,6 +1093,23 @@ def local_change(
 
 
 @numba.njit(cache=True, nogil=True)
+def model_flow_field(
+    h: NDArray[np.float64], xs: NDArray[np.float64], ys: NDArray[np.float64]
+) -> F32:
+    """``model_flow_grid`` as one (rows, cols, 2) float32 field of (u, v): a block flow's
+    layout (the arithmetic in float64, rounded once)."""
+    out = np.empty((ys.size, xs.size, 2), np.float32)
+    for r in range(ys.size):
+        y = ys[r]
+        for c in range(xs.size):
+            x = xs[c]
+            den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+            out[r, c, 0] = x - (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den
+            out[r, c, 1] = y - (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def _flow_mapped(h: NDArray[np.float64], x: float, y: float) -> tuple[float, float]:
     """Where ``h`` maps (x, y), as x minus the flow ``model_flow`` gives there."""
     den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
@@ -1259,14 +1276,20 @@ def warm_up() -> None:
             edges, edges[:, 0] > 0,
         )  # fmt: skip
     model_residuals(np.eye(3).reshape(1, 3, 3), pts, pts, pts, pts)
-    model_flow(np.eye(3), pts, pts)
+    fixed = np.eye(3)
+    fixed.flags.writeable = False  # as numeric.inverse's memo hands a matrix over
+    for matrix in (np.eye(3), fixed):
+        model_flow(matrix, pts, pts)
+        local_change(matrix, np.zeros((2, 2), np.float64))
     picks = np.zeros((2, 3), np.intp)
     picks.flags.writeable = False  # as egomotion's memo hands them over
     three_point_affines(pts, pts, pts, pts, picks, 1e-4)
     spread_score(np.zeros((2, 9), np.bool_), np.arange(9, dtype=np.intp), 3, 3, 2)
     looming(np.zeros((2, 5, 3), np.float64), np.full(2, 5, np.int64), 30.0, 0.1, 2.0, 0.025)
     model_flow_grid(np.eye(3), pts, pts)
-    local_change(np.eye(3), np.zeros((2, 2), np.float64))
+    centres = pts.copy()
+    centres.flags.writeable = False  # as the pipeline's memo hands them over
+    model_flow_field(np.eye(3), centres, centres)
     grid = np.zeros((2, 2, 2), np.int32)
     grid_vectors(grid.astype(np.float32), 2, 2, 2.0, 2)
     beyond(grid, grid, 1, grid)

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from service.config import EgoMotionConfig, VisionConfig
 from service.errors import FrameError
 from service.messages import Detection, Detections, EgoMotion, FlowField, Tracks
+from service.vision import kernels
 from service.vision.appearance import Candidate, WatchState, find_candidates, watch
 from service.vision.blockflow import (
     BlockFlow,
@@ -45,7 +46,7 @@ from service.vision.detect import (
     detect,
     present_at_tracks,
 )
-from service.vision.egomotion import Pinhole, fit_egomotion, no_motion, predict
+from service.vision.egomotion import Pinhole, fit_egomotion, no_motion
 from service.vision.extent import block_size_px, refine_extent
 from service.vision.frames import to_gray
 from service.vision.numeric import inverse
@@ -236,10 +237,17 @@ def _compensated_difference(prev: F32, cur: F32, matrix: F64, scale: float) -> F
 def _working_prediction(bf: BlockFlow, matrix: F64, scale: float) -> F32:
     """The ego-motion as per-block flow on the working grid: where the rescan looks, and the
     next frame's global-motion candidate (the camera's motion changes little between frames)."""
-    hs, ws = bf.shape
-    xs, ys = block_centers(hs, ws, bf.block_px)
-    pu, pv = predict(_working_matrix(matrix, scale), xs[None, :], ys[:, None])  # the grid
-    return np.stack([pu, pv], axis=-1).astype(np.float32)
+    xs, ys = _working_centers(bf.shape, bf.block_px)
+    return kernels.model_flow_field(_working_matrix(matrix, scale), xs, ys)
+
+
+@functools.lru_cache(maxsize=8)
+def _working_centers(work_shape: tuple[int, int], block_px: int) -> tuple[F64, F64]:
+    """The block centres (x of each column, y of each row) in working pixels, float64 (a memo:
+    the sizes repeat; read-only)."""
+    xs, ys = (c.astype(np.float64) for c in block_centers(*work_shape, block_px))
+    xs.flags.writeable = ys.flags.writeable = False
+    return xs, ys
 
 
 def _unexplained(blocks: Change, bar: float, most: int) -> NDArray[np.intp]:

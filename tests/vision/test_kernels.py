@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from service.config import AppearanceConfig, DetectConfig, EgoMotionConfig, FlowConfig
+from service.config import (
+    AppearanceConfig,
+    DetectConfig,
+    EgoMotionConfig,
+    FlowConfig,
+    VisionConfig,
+)
 from service.messages import Detection
 from service.vision import kernels
 from service.vision.appearance import WatchState, _cell_maps, find_candidates, watch
@@ -15,6 +21,7 @@ from service.vision.blockflow import block_flow
 from service.vision.detect import Change, change_ratio
 from service.vision.egomotion import fit_egomotion, predict
 from service.vision.extent import refine_extent
+from service.vision.pipeline import FlowEstimator, Perceiver
 
 F32 = NDArray[np.float32]
 I32 = NDArray[np.int32]
@@ -232,6 +239,7 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "model_residuals",
         "model_flow",
         "model_flow_grid",
+        "model_flow_field",
         "ring_ratio",
         "three_point_affines",
         "spread_score",
@@ -270,6 +278,12 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
     assert predict(prior, xs, xs)[0].shape == xs.shape
     peak = np.abs(grid[0] + 1.0).astype(np.float32)
     assert change_ratio(Change(peak, peak), above=0.5).shape == peak.shape
+    ground = np.clip(_image(240, 320, seed=14, blur=2.0), 0, 255).astype(np.uint8)
+    ground[100:104, 150:154] = 20  # and a dark spot
+    for scene in (sky, ground):  # the whole frame path, without and with a valid ego-motion
+        flow, perceiver = FlowEstimator(VisionConfig()), Perceiver(VisionConfig())
+        for i in range(4):
+            perceiver.step(flow.step(np.roll(scene, i, axis=1), i, i / 30.0))
     after = {name: len(getattr(kernels, name).signatures) for name in compiled}
     assert after == compiled
 
