@@ -24,8 +24,6 @@ from numpy.typing import NDArray
 from service.config import DetectConfig
 from service.messages import Detection, EgoMotion, FlowField
 from service.vision import kernels
-from service.vision.blockflow import principal_axes
-from service.vision.egomotion import predict
 from service.vision.numeric import median
 
 F32 = NDArray[np.float32]
@@ -62,11 +60,14 @@ class DetectorState:
 
 @dataclass(frozen=True, slots=True)
 class Residual:
-    """Residual flow per block: what moves differently from the camera's own motion."""
+    """Residual flow per block: what moves differently from the camera's own motion; and
+    whether the block's content was (nearly all) inside the previous frame, by the ego-motion
+    (a block whose content entered the view since has no match)."""
 
     u: F32
     v: F32
     speed: F32
+    in_view: NDArray[np.bool_]
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,31 +114,27 @@ class Focus:
 
 
 def residual_flow(flow: FlowField, ego: EgoMotion) -> Residual:
-    """Measured minus predicted flow at every block centre (input-frame px/frame)."""
-    gx, gy = _centres(flow)
-    pu, pv = predict(ego.matrix, gx, gy)
-    ru = (flow.u_px - pu).astype(np.float32)
-    rv = (flow.v_px - pv).astype(np.float32)
-    return Residual(ru, rv, np.hypot(ru, rv).astype(np.float32))
+    """Measured minus predicted flow at every block centre (input-frame px/frame), and which
+    blocks' content was at least ``_MIN_COVERAGE`` inside the previous frame by the
+    prediction (one compiled pass: ``kernels.residual_field``)."""
+    h, w = flow.frame_shape
+    ru, rv, speed, in_view = kernels.residual_field(
+        np.ascontiguousarray(ego.matrix, np.float64),
+        np.ascontiguousarray(flow.u_px, np.float32),
+        np.ascontiguousarray(flow.v_px, np.float32),
+        flow.centers_x_px,
+        flow.centers_y_px,
+        0.5 * flow.block_px,
+        h,
+        w,
+        _MIN_COVERAGE,
+    )
+    return Residual(ru, rv, speed, in_view)
 
 
 def _centres(flow: FlowField) -> tuple[F32, F32]:
     """The block centres' x (1, cols) and y (rows, 1): broadcast, they are the grid's."""
     return flow.centers_x_px[None, :], flow.centers_y_px[:, None]
-
-
-def _in_view(flow: FlowField, res: Residual, gx: F32, gy: F32) -> NDArray[np.bool_]:
-    """Blocks whose content was (nearly all) inside the previous frame, by the ego-motion."""
-    h, w = flow.frame_shape
-    half = 0.5 * flow.block_px
-    # Source of the block under the predicted motion: x - (measured - residual).
-    sx = gx - (flow.u_px - res.u)
-    sy = gy - (flow.v_px - res.v)
-    ox = np.clip(sx + half - (w - 0.5), 0.0, None) + np.clip(-0.5 - (sx - half), 0.0, None)
-    oy = np.clip(sy + half - (h - 0.5), 0.0, None) + np.clip(-0.5 - (sy - half), 0.0, None)
-    side = float(flow.block_px)
-    covered = np.clip(1.0 - ox / side, 0.0, 1.0) * np.clip(1.0 - oy / side, 0.0, 1.0)
-    return np.asarray(covered >= _MIN_COVERAGE)
 
 
 def change_ratio(change: Change, above: float = 0.0) -> F32:
@@ -163,18 +160,6 @@ def _change_ratio(peak: F32, where: NDArray[np.bool_], floor: float) -> F32:
         cv2.copyMakeBorder(peak, _RING, _RING, _RING, _RING, cv2.BORDER_REFLECT), np.float32
     )
     return kernels.ring_ratio(pad, np.ascontiguousarray(where), _RING_DR, _RING_DC, _RING, floor)
-
-
-def _aperture_speed(res: Residual, tensor: F32, floor: float) -> F32:
-    """Residual speed with the component along the block's weak texture direction scaled by
-    sqrt(lambda_min / lambda_max) of its structure tensor (but not below sqrt(floor)): a
-    Mahalanobis distance in units of the across-edge uncertainty. Isotropic texture keeps the
-    plain speed."""
-    lam_max, lam_min, ex, ey = principal_axes(tensor)
-    across = res.u * ex + res.v * ey
-    along = res.v * ex - res.u * ey
-    ratio = np.maximum(lam_min / np.maximum(lam_max, 1e-9), floor)
-    return np.asarray(np.sqrt(across * across + ratio * along * along), np.float32)
 
 
 def _focus_mask(focus: Sequence[Focus], gx: F32, gy: F32) -> NDArray[np.bool_]:
@@ -220,13 +205,23 @@ def detect(
     res = residual_flow(flow, ego)
     gx, gy = _centres(flow)
     weight = flow.weight
-    trusted = (weight >= cfg.min_weight) & _in_view(flow, res, gx, gy)
+    trusted = (weight >= cfg.min_weight) & res.in_view
     near = _focus_mask(focus, gx, gy) if focus else np.zeros(weight.shape, bool)
     scale = np.clip(weight / cfg.full_weight, 0.0, 1.0)
     if not ego.valid and cfg.against_rest:
         res = _against_the_rest(res, trusted)
     plain = res.speed * scale
-    tested = plain if tensor is None else _aperture_speed(res, tensor, cfg.aperture_floor) * scale
+    if tensor is None:
+        tested = plain
+    else:
+        # Residual speed with the component along the block's weak texture direction scaled by
+        # sqrt(lambda_min / lambda_max) of its structure tensor (not below sqrt(floor)): a
+        # Mahalanobis distance in units of the across-edge uncertainty. Isotropic texture
+        # keeps the plain speed.
+        c = np.ascontiguousarray
+        tested = kernels.aperture_speed(
+            res.u, res.v, c(tensor, np.float32), cfg.aperture_floor, c(scale, np.float32)
+        )
     state = _update_stats(tested[trusted & ~near], cfg, state)
     mu, sigma = (state.mu, state.sigma) if state.frames else (cfg.prior_mu, cfg.prior_sigma)
     threshold = max(abs(mu) + cfg.k_sigma * sigma, cfg.min_speed_px_per_frame)
@@ -299,7 +294,7 @@ def present_at_tracks(
     if not free:
         return ()
     gx, gy = _centres(flow)
-    where = _focus_mask(free, gx, gy) & _in_view(flow, res, gx, gy)
+    where = _focus_mask(free, gx, gy) & res.in_view
     where[0, :] = where[-1, :] = False
     where[:, 0] = where[:, -1] = False
     where &= change.peak > cfg.presence_min_change
@@ -335,7 +330,7 @@ def _against_the_rest(res: Residual, trusted: NDArray[np.bool_]) -> Residual:
             continue
         ru[own] -= np.float32(median(res.u[rest]))
         rv[own] -= np.float32(median(res.v[rest]))
-    return Residual(ru, rv, np.hypot(ru, rv).astype(np.float32))
+    return Residual(ru, rv, np.hypot(ru, rv).astype(np.float32), res.in_view)
 
 
 def _objects(

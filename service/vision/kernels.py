@@ -672,22 +672,46 @@ def principal_axes(tensor: F32) -> F32:
     where the tensor is isotropic. In float32, as numpy's elementwise expression gives it."""
     rows, cols = tensor.shape[0], tensor.shape[1]
     out = np.empty((4, rows, cols), np.float32)
-    zero = np.float32(0.0)
-    tiny = np.float32(1e-9)
     for r in range(rows):
         for c in range(cols):
-            sxx, sxy, syy = tensor[r, c, 0], tensor[r, c, 1], tensor[r, c, 2]
-            lam_max, lam_min = _eigenvalues(sxx, sxy, syy)
-            ex, ey = sxy, lam_max - sxx
-            norm = np.hypot(ex, ey)
-            if norm < tiny:
-                ex, ey = np.float32(1.0), zero
-            else:
-                ex, ey = ex / norm, ey / norm
+            lam_max, lam_min, ex, ey = _axes(tensor[r, c, 0], tensor[r, c, 1], tensor[r, c, 2])
             out[0, r, c] = lam_max
             out[1, r, c] = lam_min
             out[2, r, c] = ex
             out[3, r, c] = ey
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _axes(
+    sxx: np.float32, sxy: np.float32, syy: np.float32
+) -> tuple[np.float32, np.float32, np.float32, np.float32]:
+    """lambda_max, lambda_min and the unit eigenvector (ex, ey) of lambda_max of
+    [[sxx, sxy], [sxy, syy]], (1, 0) where it is isotropic; in float32."""
+    lam_max, lam_min = _eigenvalues(sxx, sxy, syy)
+    ex, ey = sxy, lam_max - sxx
+    norm = np.hypot(ex, ey)
+    if norm < np.float32(1e-9):
+        return lam_max, lam_min, np.float32(1.0), np.float32(0.0)
+    return lam_max, lam_min, ex / norm, ey / norm
+
+
+@numba.njit(cache=True, nogil=True)
+def aperture_speed(ru: F32, rv: F32, tensor: F32, floor: float, scale: F32) -> F32:
+    """Per block, the residual (``ru, rv``) speed with its component along the block's weak
+    texture direction (``tensor``'s principal axes, as ``principal_axes`` gives them) scaled
+    by sqrt(lambda_min / lambda_max), not below sqrt(``floor``), times ``scale``; in float32,
+    as numpy's elementwise expression gives it."""
+    rows, cols = ru.shape
+    out = np.empty((rows, cols), np.float32)
+    tiny, least = np.float32(1e-9), np.float32(floor)
+    for r in range(rows):
+        for c in range(cols):
+            lam_max, lam_min, ex, ey = _axes(tensor[r, c, 0], tensor[r, c, 1], tensor[r, c, 2])
+            across = ru[r, c] * ex + rv[r, c] * ey
+            along = rv[r, c] * ex - ru[r, c] * ey
+            ratio = max(lam_min / max(lam_max, tiny), least)
+            out[r, c] = np.sqrt(across * across + ratio * along * along) * scale[r, c]
     return out
 
 
@@ -1110,6 +1134,51 @@ def model_flow_field(
 
 
 @numba.njit(cache=True, nogil=True)
+def residual_field(
+    h: NDArray[np.float64],
+    u: F32,
+    v: F32,
+    xs: F32,
+    ys: F32,
+    half: float,
+    height: int,
+    width: int,
+    min_coverage: float,
+) -> tuple[F32, F32, F32, NDArray[np.bool_]]:
+    """Per block (centres ``xs`` of the columns, ``ys`` of the rows): the measured flow
+    ``u, v`` minus what the model ``h`` predicts there, its speed, and whether the block's
+    content (a square ``2 half`` wide) was at least ``min_coverage`` inside the previous
+    ``height`` x ``width`` frame by the prediction. In float32 where numpy computes these in
+    float32 (the prediction in float64), to the bit."""
+    rows, cols = u.shape
+    ru = np.empty((rows, cols), np.float32)
+    rv = np.empty((rows, cols), np.float32)
+    speed = np.empty((rows, cols), np.float32)
+    in_view = np.empty((rows, cols), np.bool_)
+    f32 = np.float32
+    hf, side, bar = f32(half), f32(2.0 * half), f32(min_coverage)
+    right, bottom, low = f32(width - 0.5), f32(height - 0.5), f32(-0.5)
+    zero, one = f32(0.0), f32(1.0)
+    for r in range(rows):
+        y = np.float64(ys[r])
+        for c in range(cols):
+            x = np.float64(xs[c])
+            den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+            pu = x - (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / den
+            pv = y - (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / den
+            a, b = f32(u[r, c] - pu), f32(v[r, c] - pv)
+            ru[r, c], rv[r, c] = a, b
+            speed[r, c] = np.hypot(a, b)
+            # The block's source by the prediction: x - (measured - residual).
+            sx, sy = xs[c] - f32(u[r, c] - a), ys[r] - f32(v[r, c] - b)
+            ox = max(f32(sx + hf) - right, zero) + max(low - f32(sx - hf), zero)
+            oy = max(f32(sy + hf) - bottom, zero) + max(low - f32(sy - hf), zero)
+            covered = min(max(one - ox / side, zero), one) * min(max(one - oy / side, zero), one)
+            in_view[r, c] = covered >= bar
+    return ru, rv, speed, in_view
+
+
+@numba.njit(cache=True, nogil=True)
 def _flow_mapped(h: NDArray[np.float64], x: float, y: float) -> tuple[float, float]:
     """Where ``h`` maps (x, y), as x minus the flow ``model_flow`` gives there."""
     den = h[2, 0] * x + h[2, 1] * y + h[2, 2]
@@ -1290,6 +1359,11 @@ def warm_up() -> None:
     centres = pts.copy()
     centres.flags.writeable = False  # as the pipeline's memo hands them over
     model_flow_field(np.eye(3), centres, centres)
+    plane32 = np.zeros((2, 2), np.float32)
+    line32 = np.zeros(2, np.float32)
+    line32.flags.writeable = False  # as the pipeline's memo hands the centres over
+    for matrix in (np.eye(3), fixed):
+        residual_field(matrix, plane32, plane32, line32, line32, 4.0, 8, 8, 0.9)
     grid = np.zeros((2, 2, 2), np.int32)
     grid_vectors(grid.astype(np.float32), 2, 2, 2.0, 2)
     beyond(grid, grid, 1, grid)
@@ -1298,6 +1372,7 @@ def warm_up() -> None:
     parabola_subpixel(grid, plane, np.zeros((4, 2, 2), np.float32), plane > 0)
     inside_weight(plane, plane, 4, 8, 8)
     principal_axes(np.zeros((2, 2, 3), np.float32))
+    aperture_speed(plane, plane, np.zeros((2, 2, 3), np.float32), 0.1, plane)
     push_pull(np.zeros((5, 5, 3), np.float32), 0.05, 0.002)
     frac = np.zeros((2, 2), np.float32)
     frac.flags.writeable = False  # as blockflow's memo hands it over

@@ -253,6 +253,8 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "block_confidence",
         "fill_in",
         "local_change",
+        "residual_field",
+        "aperture_speed",
         "looming",
         "object_extent",
     )
@@ -664,3 +666,49 @@ def test_object_extent_is_opencvs_components_and_numpys_percentile(seed: int) ->
             assert tuple(int(v) for v in got[1]) == box
         if found is not None:
             assert np.allclose(got[2:], found, rtol=1e-5, atol=1e-5)
+
+
+def test_residual_field_is_numpys_prediction_and_coverage() -> None:
+    """The compiled residual gives, to the bit, what numpy's elementwise code gives: measured
+    minus predicted flow (float64 prediction, float32 result), its float32 speed, and whether
+    the block's content was at least 0.9 inside the previous frame (float32 arithmetic)."""
+    rng = np.random.default_rng(5)
+    h, w, n = 240, 320, 16
+    xs = (np.arange(w // n) * n + n / 2 - 0.5).astype(np.float32)
+    ys = (np.arange(h // n) * n + n / 2 - 0.5).astype(np.float32)
+    matrix = np.array([[1.01, 0.002, -3.5], [-0.001, 0.99, 2.25], [1e-5, -2e-5, 1.0]])
+    u = rng.normal(2.0, 3.0, (len(ys), len(xs))).astype(np.float32)
+    v = rng.normal(-1.0, 3.0, (len(ys), len(xs))).astype(np.float32)
+    ru, rv, speed, in_view = kernels.residual_field(matrix, u, v, xs, ys, n / 2, h, w, 0.9)
+    pu, pv = predict(matrix, xs[None, :], ys[:, None])
+    ref_u, ref_v = (u - pu).astype(np.float32), (v - pv).astype(np.float32)
+    assert np.array_equal(ru, ref_u)
+    assert np.array_equal(rv, ref_v)
+    assert np.array_equal(speed, np.hypot(ref_u, ref_v).astype(np.float32))
+    sx, sy = xs[None, :] - (u - ref_u), ys[:, None] - (v - ref_v)
+    half = n / 2
+    ox = np.clip(sx + half - (w - 0.5), 0.0, None) + np.clip(-0.5 - (sx - half), 0.0, None)
+    oy = np.clip(sy + half - (h - 0.5), 0.0, None) + np.clip(-0.5 - (sy - half), 0.0, None)
+    covered = np.clip(1.0 - ox / float(n), 0.0, 1.0) * np.clip(1.0 - oy / float(n), 0.0, 1.0)
+    expect = covered >= 0.9
+    assert np.array_equal(in_view, expect)
+    assert 0 < int((~expect).sum()) < expect.size // 4  # the edge blocks, some of them
+
+
+def test_aperture_speed_is_numpys_expression_on_the_principal_axes() -> None:
+    """The compiled aperture speed gives, to the bit, numpy's float32 expression on the
+    principal axes: the residual along an edge scaled down, isotropic texture unchanged."""
+    rng = np.random.default_rng(6)
+    rows, cols = 15, 20
+    gx, gy = rng.normal(0, 5, (2, rows, cols)).astype(np.float32)
+    tensor = np.stack([gx * gx + 0.5, gx * gy, gy * gy + 0.01], axis=-1).astype(np.float32)
+    tensor[0, 0] = (4.0, 0.0, 4.0)  # isotropic
+    ru, rv = rng.normal(0, 2, (2, rows, cols)).astype(np.float32)
+    scale = rng.random((rows, cols)).astype(np.float32)
+    got = kernels.aperture_speed(ru, rv, tensor, 0.1, scale)
+    lam_max, lam_min, ex, ey = kernels.principal_axes(tensor)
+    across, along = ru * ex + rv * ey, rv * ex - ru * ey
+    ratio = np.maximum(lam_min / np.maximum(lam_max, 1e-9), 0.1)
+    expect = np.sqrt(across * across + ratio * along * along).astype(np.float32) * scale
+    assert np.array_equal(got, expect)
+    assert np.isclose(got[0, 0], np.hypot(ru[0, 0], rv[0, 0]) * scale[0, 0], rtol=1e-6)
