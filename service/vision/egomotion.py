@@ -128,30 +128,23 @@ def _edge_rows(
     (at most ``_MAX_FIT_BLOCKS``, evenly thinned)."""
     if edges is None or edges.flat.size == 0:
         return np.zeros((0, 6), np.float64)
-    keep = slice(None, None, -(-edges.flat.size // _MAX_FIT_BLOCKS))
-    flat = edges.flat[keep]
-    x, y = (gx[flat] - centre[0]) / norm_px, (gy[flat] - centre[1]) / norm_px
-    ex, ey = edges.ex[keep].astype(np.float64), edges.ey[keep].astype(np.float64)
-    pn = ex * x + ey * y - edges.normal[keep].astype(np.float64) / norm_px
-    rows = np.stack([x, y, ex, ey, pn, edges.weight[keep].astype(np.float64)], axis=1)
-    return np.ascontiguousarray(rows)
+    c = np.ascontiguousarray
+    return kernels.edge_rows(
+        c(edges.flat, np.intp), c(edges.ex, np.float32), c(edges.ey, np.float32),
+        c(edges.normal, np.float32), c(edges.weight, np.float32), gx, gy, centre, norm_px,
+        _MAX_FIT_BLOCKS,
+    )  # fmt: skip
 
 
-def _spread(nx: F64, ny: F64, w: F64) -> float:
-    """Std of the positions along their narrower principal axis (weighted)."""
-    total = float(w.sum())
-    if total <= 0:
-        return 0.0
-    mx, my = float(w @ nx) / total, float(w @ ny) / total
-    dx, dy = nx - mx, ny - my
-    cxx, cyy, cxy = (
-        float(w @ (dx * dx)) / total,
-        float(w @ (dy * dy)) / total,
-        float(w @ (dx * dy)) / total,
-    )
-    half_tr = 0.5 * (cxx + cyy)
-    disc = np.sqrt(max(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0.0))
-    return float(np.sqrt(max(half_tr - disc, 0.0)))
+@functools.lru_cache(maxsize=8)
+def _grid(xs: bytes, ys: bytes) -> tuple[F64, F64, float, float]:
+    """The block centres row by row (x, y: float64) of the grid of columns at ``xs`` and rows
+    at ``ys`` (float32 bytes), and their mean (a memo: the grid repeats; read-only)."""
+    x, y = np.frombuffer(xs, np.float32), np.frombuffer(ys, np.float32)
+    gx = np.tile(x.astype(np.float64), len(y))
+    gy = np.repeat(y.astype(np.float64), len(x))
+    gx.flags.writeable = gy.flags.writeable = False
+    return gx, gy, float(gx.mean()), float(gy.mean())
 
 
 class _Fit:
@@ -180,7 +173,7 @@ class _Fit:
         """(matrix, residual of every block, model) from ``start`` fitted to ``inlier``."""
         nx, ny, npx, npy = self.nx, self.ny, self.npx, self.npy
         n_in = int(inlier.sum())
-        model = _model_for(_spread(nx[inlier], ny[inlier], np.ones(n_in)), n_in, self.cfg.model)
+        model = _model_for(kernels.narrow_spread(nx, ny, inlier), n_in, self.cfg.model)
         start = np.ascontiguousarray(start, np.float64)
         edge_in = np.abs(kernels.edge_residuals(start, self.edges)) <= self.inlier_n
         h_norm, resid, _ = kernels.fit_model(
@@ -308,27 +301,23 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     few trusted blocks but the helicopter's and a few at the wall's corners; the wall's
     stripes say how the camera moves across them.
     """
-    gx = np.tile(xs.astype(np.float64), len(ys))  # the block centres, row by row
-    gy = np.repeat(ys.astype(np.float64), len(xs))
-    fu, fv = u.ravel().astype(np.float64), v.ravel().astype(np.float64)
-    fw = weight.ravel().astype(np.float64)
-    good = (fw >= cfg.min_weight) & np.isfinite(fu) & np.isfinite(fv)
-    n_blocks = max(good.size, 1)
-    total_w = float(fw[np.isfinite(fw)].sum())
-    idx = np.flatnonzero(good)
+    gx, gy, cx, cy = _grid(xs.tobytes(), ys.tobytes())
+    c = np.ascontiguousarray
+    n_blocks = max(u.size, 1)
+    # The trusted blocks (weight, finite flow), thinned evenly to _MAX_FIT_BLOCKS.
+    idx, nx, ny, npx, npy, w0, n_good = kernels.fit_blocks(
+        c(u, np.float32), c(v, np.float32), c(weight, np.float32), gx, gy, (cx, cy),
+        norm_px, cfg.min_weight, _MAX_FIT_BLOCKS,
+    )  # fmt: skip
     # An edge fixes one component of the motion where a block fixes two: it counts half
     # towards the support (the blocks of the field that agree).
     n_edges = edges.flat.size if edges is not None and cfg.edges else 0
-    if len(idx) < _MIN_BLOCKS or len(idx) + _EDGE_SUPPORT * n_edges < cfg.min_support * n_blocks:
+    if n_good < _MIN_BLOCKS or n_good + _EDGE_SUPPORT * n_edges < cfg.min_support * n_blocks:
         return EgoMotion(cfg.model, IDENTITY.copy(), False, 0.0, 0.0)
-    if len(idx) > _MAX_FIT_BLOCKS:
-        idx = idx[:: -(-len(idx) // _MAX_FIT_BLOCKS)]
-    cx, cy = gx.mean(), gy.mean()
+    fw = weight.ravel().astype(np.float64)
+    total_w = float(fw[np.isfinite(fw)].sum())
     t = np.array([[1 / norm_px, 0, -cx / norm_px], [0, 1 / norm_px, -cy / norm_px], [0, 0, 1]])
     t_inv = inverse(t)
-    nx, ny = (gx[idx] - cx) / norm_px, (gy[idx] - cy) / norm_px
-    npx, npy = nx - fu[idx] / norm_px, ny - fv[idx] / norm_px
-    w0 = fw[idx]
     inlier_n = cfg.inlier_px / norm_px
     prior_n = t @ prior @ t_inv if prior is not None else None
     erows = _edge_rows(edges if cfg.edges else None, gx, gy, (cx, cy), norm_px)
@@ -372,7 +361,8 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     matrix /= matrix[2, 2]
     if camera is not None and cfg.rotation and model != "homography" and n_in >= _MIN_BLOCKS:
         rot, resid_px = _fit_rotation(
-            gx[idx], gy[idx], fu[idx], fv[idx], w0, inlier, camera, cfg
+            gx[idx], gy[idx], u.ravel()[idx].astype(np.float64), v.ravel()[idx].astype(np.float64),
+            w0, inlier, camera, cfg,
         )  # fmt: skip
         agree_rot = resid_px <= cfg.inlier_px
         both = inlier & agree_rot
@@ -391,7 +381,7 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
             n_in = int(inlier.sum())
     in_w = float((w0 * inlier).sum())
     fraction = in_w / max(float(w0.sum()), 1e-12)
-    agreeing = n_in * (good.sum() / len(idx))  # subsampling thins evenly: the whole field's
+    agreeing = n_in * (n_good / len(idx))  # subsampling thins evenly: the whole field's
     if erows.shape[0]:
         h_final = t @ matrix @ t_inv
         e_in = np.abs(kernels.edge_residuals(h_final / h_final[2, 2], erows)) <= inlier_n
@@ -401,7 +391,7 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     wts = w0 * inlier + 1e-12  # np.average's arithmetic, without its checks
     rms = float(np.sqrt((resid**2 * wts).sum() / wts.sum())) * norm_px
     # Subsampling thins the blocks evenly: scale the kept weight back to the whole field.
-    support = min(in_w * (good.sum() / len(idx)) / max(total_w, 1e-12), 1.0)
+    support = min(in_w * (n_good / len(idx)) / max(total_w, 1e-12), 1.0)
     valid = (
         n_in >= _MIN_BLOCKS
         and agreeing >= cfg.min_support * n_blocks

@@ -1219,6 +1219,121 @@ def edge_residuals(h: NDArray[np.float64], edges: NDArray[np.float64]) -> NDArra
 
 
 @numba.njit(cache=True, nogil=True)
+def fit_blocks(  # the trusted blocks' rows of the ego-motion fit
+    u: F32,
+    v: F32,
+    weight: F32,
+    gx: NDArray[np.float64],
+    gy: NDArray[np.float64],
+    centre: tuple[float, float],
+    norm_px: float,
+    min_weight: float,
+    most: int,
+) -> tuple[
+    NDArray[np.intp],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    int,
+]:
+    """The blocks (flat indices, row by row) weighing ``min_weight`` or more with a finite
+    flow, evenly thinned to at most ``most`` (every k-th), in normalised coordinates: index,
+    x, y (block centre ``gx, gy`` about ``centre``, over ``norm_px``), where they were in the
+    previous frame (x - u / norm_px, ...) and their weight; and how many there were before
+    the thinning."""
+    n = u.size
+    uf, vf, wf = u.ravel(), v.ravel(), weight.ravel()
+    good = np.empty(n, np.intp)
+    k = 0
+    for i in range(n):
+        fu, fv, fw = np.float64(uf[i]), np.float64(vf[i]), np.float64(wf[i])
+        if fw >= min_weight and np.isfinite(fu) and np.isfinite(fv):
+            good[k] = i
+            k += 1
+    step = max(-(-k // most), 1)
+    m = -(-k // step)
+    idx = np.empty(m, np.intp)
+    nx, ny = np.empty(m, np.float64), np.empty(m, np.float64)
+    npx, npy = np.empty(m, np.float64), np.empty(m, np.float64)
+    w0 = np.empty(m, np.float64)
+    cx, cy = centre
+    for j in range(m):
+        i = good[j * step]
+        idx[j] = i
+        x = (gx[i] - cx) / norm_px
+        y = (gy[i] - cy) / norm_px
+        nx[j], ny[j] = x, y
+        npx[j] = x - np.float64(uf[i]) / norm_px
+        npy[j] = y - np.float64(vf[i]) / norm_px
+        w0[j] = wf[i]
+    return idx, nx, ny, npx, npy, w0, k
+
+
+@numba.njit(cache=True, nogil=True)
+def edge_rows(
+    flat: NDArray[np.intp],
+    ex: F32,
+    ey: F32,
+    normal: F32,
+    weight: F32,
+    gx: NDArray[np.float64],
+    gy: NDArray[np.float64],
+    centre: tuple[float, float],
+    norm_px: float,
+    most: int,
+) -> NDArray[np.float64]:
+    """(m, 6) rows x, y, ex, ey, e . x_prev, weight of the edges (flat grid indices ``flat``,
+    unit normals, their flow along the normal in px) in normalised coordinates (about
+    ``centre``, over ``norm_px``), evenly thinned to at most ``most`` (every k-th)."""
+    n = flat.size
+    step = max(-(-n // most), 1)
+    m = -(-n // step)
+    rows = np.empty((m, 6), np.float64)
+    cx, cy = centre
+    for j in range(m):
+        k = j * step
+        i = flat[k]
+        x, y = (gx[i] - cx) / norm_px, (gy[i] - cy) / norm_px
+        a, b = np.float64(ex[k]), np.float64(ey[k])
+        rows[j, 0], rows[j, 1], rows[j, 2], rows[j, 3] = x, y, a, b
+        rows[j, 4] = a * x + b * y - np.float64(normal[k]) / norm_px
+        rows[j, 5] = weight[k]
+    return rows
+
+
+@numba.njit(cache=True, nogil=True)
+def narrow_spread(
+    x: NDArray[np.float64], y: NDArray[np.float64], inlier: NDArray[np.bool_]
+) -> float:
+    """The std of the ``inlier`` points' positions along their narrower principal axis (0
+    for none)."""
+    n = 0
+    mx = my = 0.0
+    for i in range(x.size):
+        if inlier[i]:
+            n += 1
+            mx += x[i]
+            my += y[i]
+    if n == 0:
+        return 0.0
+    mx /= n
+    my /= n
+    cxx = cyy = cxy = 0.0
+    for i in range(x.size):
+        if inlier[i]:
+            dx, dy = x[i] - mx, y[i] - my
+            cxx += dx * dx
+            cyy += dy * dy
+            cxy += dx * dy
+    cxx, cyy, cxy = cxx / n, cyy / n, cxy / n
+    half_tr = 0.5 * (cxx + cyy)
+    disc = np.sqrt(max(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0.0))
+    return np.sqrt(max(half_tr - disc, 0.0))
+
+
+@numba.njit(cache=True, nogil=True)
 def _robust_weights(
     w: NDArray[np.float64], w0: NDArray[np.float64], resid: NDArray[np.float64],
     huber: float, cut: float,
@@ -1345,6 +1460,14 @@ def warm_up() -> None:
             edges, edges[:, 0] > 0,
         )  # fmt: skip
     model_residuals(np.eye(3).reshape(1, 3, 3), pts, pts, pts, pts)
+    grid = pts.copy()
+    grid.flags.writeable = False  # as egomotion's memo hands the block centres over
+    field32 = np.zeros((3, 3), np.float32)
+    fit_blocks(field32, field32, field32, grid, grid, (0.0, 0.0), 1.0, 0.1, 4)
+    flat = np.arange(3, dtype=np.intp)
+    line = np.zeros(3, np.float32)
+    edge_rows(flat, line, line, line, line, grid, grid, (0.0, 0.0), 1.0, 2)
+    narrow_spread(pts, pts, pts > 0)
     fixed = np.eye(3)
     fixed.flags.writeable = False  # as numeric.inverse's memo hands a matrix over
     for matrix in (np.eye(3), fixed):

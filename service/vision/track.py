@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import math
 import statistics
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,11 +35,12 @@ _MIN_GROWTH_SAMPLES = 8  # hits the growth rate must be fitted over before it gi
 Mat = tuple[float, float, float, float, float, float, float, float, float]
 
 
-@dataclass(frozen=True, slots=True)
-class _Anchor:
+class _Anchor(NamedTuple):
     """A past position of the track carried along with the background to the current frame,
     and the residual flow the track has reported since: where the flow says it should be now
-    is ``(x + dx, y + dy)``."""
+    is ``(x + dx, y + dy)``. (The tracker's records are named tuples, not frozen dataclasses:
+    as immutable, and rebuilt every frame at a fraction of the cost; they stay in this
+    module.)"""
 
     x: float
     y: float
@@ -47,8 +49,7 @@ class _Anchor:
     age: int  # the track's age when the anchor was set
 
 
-@dataclass(frozen=True, slots=True)
-class _TrackState:
+class _TrackState(NamedTuple):
     track_id: int
     center: tuple[float, float]
     velocity: tuple[float, float]  # image-plane px/frame (the object's own flow)
@@ -250,8 +251,7 @@ def update(
             spans = _with_span(t.spans, t.age, d, cfg.growth_frames)
             g = cfg.growth_alpha
             out.append(
-                replace(
-                    t,
+                t._replace(
                     center=d.center_px,
                     velocity=((1 - a) * t.velocity[0] + a * fx, (1 - a) * t.velocity[1] + a * fy),
                     residual=((1 - a) * t.residual[0] + a * vx, (1 - a) * t.residual[1] + a * vy),
@@ -279,8 +279,7 @@ def update(
             if t.misses + 1 > cfg.max_misses or not (t.confirmed or history):
                 continue  # ended: too many misses, or a tentative track that never repeated
             out.append(
-                replace(
-                    t,
+                t._replace(
                     center=pred[ti],
                     history=history,
                     consistent=(t.consistent << 1) & window_mask,

@@ -254,6 +254,9 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "fill_in",
         "local_change",
         "residual_field",
+        "fit_blocks",
+        "edge_rows",
+        "narrow_spread",
         "aperture_speed",
         "looming",
         "object_extent",
@@ -712,3 +715,43 @@ def test_aperture_speed_is_numpys_expression_on_the_principal_axes() -> None:
     expect = np.sqrt(across * across + ratio * along * along).astype(np.float32) * scale
     assert np.array_equal(got, expect)
     assert np.isclose(got[0, 0], np.hypot(ru[0, 0], rv[0, 0]) * scale[0, 0], rtol=1e-6)
+
+
+def test_fit_blocks_and_edge_rows_are_numpys_selection_and_normalisation() -> None:
+    """The ego-motion fit's rows: the trusted blocks (weight, finite flow) thinned to every
+    k-th, in normalised coordinates, and the edges' rows, as numpy's indexing gives them, to
+    the bit; the narrow spread is the weighted principal-axis formula with unit weights."""
+    rng = np.random.default_rng(7)
+    rows, cols, most = 30, 40, 400
+    xs = (np.arange(cols) * 16 + 7.5).astype(np.float32)
+    ys = (np.arange(rows) * 16 + 7.5).astype(np.float32)
+    u, v = rng.normal(0, 3, (2, rows, cols)).astype(np.float32)
+    weight = rng.random((rows, cols)).astype(np.float32)
+    u[3, 4] = np.nan
+    gx, gy = np.tile(xs.astype(np.float64), rows), np.repeat(ys.astype(np.float64), cols)
+    cx, cy, norm = float(gx.mean()), float(gy.mean()), 400.0
+    idx, nx, ny, npx, npy, w0, n_good = kernels.fit_blocks(
+        u, v, weight, gx, gy, (cx, cy), norm, 0.1, most
+    )
+    fu, fv, fw = (a.ravel().astype(np.float64) for a in (u, v, weight))
+    good = np.flatnonzero((fw >= 0.1) & np.isfinite(fu) & np.isfinite(fv))
+    assert n_good == good.size > most
+    ref = good[:: -(-good.size // most)]
+    assert np.array_equal(idx, ref)
+    assert np.array_equal(nx, (gx[ref] - cx) / norm)
+    assert np.array_equal(npx, (gx[ref] - cx) / norm - fu[ref] / norm)
+    assert np.array_equal(npy, (gy[ref] - cy) / norm - fv[ref] / norm)
+    assert np.array_equal(w0, fw[ref])
+    flat = np.sort(rng.choice(rows * cols, 500, replace=False)).astype(np.intp)
+    ex, ey, normal, strength = rng.normal(0, 1, (4, 500)).astype(np.float32)
+    got = kernels.edge_rows(flat, ex, ey, normal, strength, gx, gy, (cx, cy), norm, most)
+    keep = slice(None, None, 2)
+    x, y = (gx[flat[keep]] - cx) / norm, (gy[flat[keep]] - cy) / norm
+    a, b = ex[keep].astype(np.float64), ey[keep].astype(np.float64)
+    pn = a * x + b * y - normal[keep].astype(np.float64) / norm
+    expect = np.stack([x, y, a, b, pn, strength[keep].astype(np.float64)], axis=1)
+    assert np.array_equal(got, expect)
+    inlier = rng.random(nx.size) < 0.5
+    px, py = nx[inlier], ny[inlier]
+    cov = np.cov(np.stack([px, py]), bias=True)
+    assert np.isclose(kernels.narrow_spread(nx, ny, inlier), np.sqrt(np.linalg.eigvalsh(cov)[0]))
