@@ -423,82 +423,31 @@ def rescan(
     For the blocks whose content the ego-motion does not explain but whose vector is the
     background's: an object moving faster than the candidate vectors reach, or one the
     coarse levels averaged away (its block there is mostly background). The whole window is
-    compared (squared differences, ``cv2.matchTemplate``); the match replaces the block's
-    vector only where it is clearly better than the ego-motion's and a distinct minimum (an
-    edge, or the horizon, matches all along itself: those keep their vector). A replaced
-    block weighs what its texture says. Blocks within ``radius`` of no full window (at the
-    frame's edge) are skipped.
+    compared (squared differences, in one compiled pass: ``kernels.rescan_blocks``); the
+    match replaces the block's vector only where it is clearly better than the ego-motion's
+    and a distinct minimum (an edge, or the horizon, matches all along itself: those keep
+    their vector). A replaced block weighs what its texture says. Blocks within ``radius``
+    of no full window (at the frame's edge) are skipped.
     """
     if radius <= 0 or blocks.size == 0:
         return flow
     n = flow.block_px
-    h, w = cur.shape
-    cols = flow.u.shape[1]
-    reach = radius + n  # the previous image as if padded this far (its edge replicated)
-    # Added to the best match: a perfect one (a flat edge matches perfectly all along itself,
-    # up to the rounding of matchTemplate) must still beat the others by the ratios.
-    floor = _RESCAN_FLOOR * n * n
     u, v, weight = flow.u.copy(), flow.v.copy(), flow.weight.copy()
-    texture = None
-    if flow.tensor is not None:
-        t = flow.tensor
-        texture = _texture_weight(principal_axes(t)[1], cfg)
-    for k in blocks.tolist():
-        r, c = divmod(int(k), cols)
-        y0, x0 = r * n, c * n
-        if y0 + n > h or x0 + n > w:
-            continue  # a clipped edge block
-        # Where the ego-motion says the block was, in the padded previous image.
-        sx = round(x0 - float(predicted[r, c, 0])) + reach - radius
-        sy = round(y0 - float(predicted[r, c, 1])) + reach - radius
-        if sx < 0 or sy < 0 or sx + n + 2 * radius > w + 2 * reach:
-            continue
-        if sy + n + 2 * radius > h + 2 * reach:
-            continue
-        window = _replicated(prev, sy - reach, sx - reach, n + 2 * radius)
-        ssd = cv2.matchTemplate(window, cur[y0 : y0 + n, x0 : x0 + n], cv2.TM_SQDIFF)
-        _, _, (mx, my), _ = cv2.minMaxLoc(ssd)
-        best = float(ssd[my, mx]) + floor
+    replaced = kernels.rescan_blocks(
+        prev, cur, u, v, np.ascontiguousarray(predicted, np.float32),
+        np.ascontiguousarray(blocks, np.intp), n, radius,
+        # Added to the best match: a perfect one (a flat edge matches perfectly all along
+        # itself, up to rounding) must still beat the others by the ratios.
+        _RESCAN_FLOOR * n * n,
         # Within a pixel of the ego-motion's vector the finest level's refinement has looked
         # (and its rounding is no new motion): only a match beyond that is news.
-        if max(abs(mx - radius), abs(my - radius)) <= _RESCAN_NEAR:
-            continue
-        ego = float(ssd[radius - 1 : radius + 2, radius - 1 : radius + 2].min())
-        if not best < _RESCAN_GAIN * ego:
-            continue
-        if not (0 < mx < 2 * radius and 0 < my < 2 * radius):
-            continue  # at the window's edge: the true minimum may lie beyond
-        apart = ssd.copy()
-        a = _RESCAN_APART
-        apart[max(my - a, 0) : my + a + 1, max(mx - a, 0) : mx + a + 1] = np.inf
-        if not best < _RESCAN_DISTINCT * float(apart.min()):
-            continue
-        at = float(ssd[my, mx])
-        dx = _parabola(float(ssd[my, mx - 1]), at, float(ssd[my, mx + 1]))
-        dy = _parabola(float(ssd[my - 1, mx]), at, float(ssd[my + 1, mx]))
-        # The block at x0 was at sx + mx + dx - reach in the previous image.
-        u[r, c] = x0 - (sx + mx + dx - reach)
-        v[r, c] = y0 - (sy + my + dy - reach)
-        if texture is not None:
-            weight[r, c] = max(float(weight[r, c]), float(texture[r, c]))
+        _RESCAN_NEAR,
+        _RESCAN_GAIN, _RESCAN_APART, _RESCAN_DISTINCT,
+    )  # fmt: skip
+    if flow.tensor is not None and replaced.any():  # a replaced block weighs its texture
+        texture = _texture_weight(principal_axes(flow.tensor)[1], cfg)
+        weight = np.where(replaced, np.maximum(weight, texture), weight).astype(np.float32)
     return replace(flow, u=u, v=v, weight=weight)
-
-
-def _replicated(image: F32, y0: int, x0: int, side: int) -> F32:
-    """The side x side window of ``image`` from (x0, y0), its edge replicated where the
-    window reaches beyond it (a view where it does not)."""
-    h, w = image.shape
-    if y0 >= 0 and x0 >= 0 and y0 + side <= h and x0 + side <= w:
-        return image[y0 : y0 + side, x0 : x0 + side]
-    ys = np.clip(np.arange(y0, y0 + side), 0, h - 1)
-    xs = np.clip(np.arange(x0, x0 + side), 0, w - 1)
-    return np.ascontiguousarray(image[ys[:, None], xs[None, :]])
-
-
-def _parabola(left: float, centre: float, right: float) -> float:
-    """Offset of the minimum of the parabola through three equally spaced values, in [-0.5, 0.5]."""
-    den = left - 2.0 * centre + right
-    return float(np.clip(0.5 * (left - right) / den, -0.5, 0.5)) if den > 0 else 0.0
 
 
 # --- the search ---------------------------------------------------------------------------------

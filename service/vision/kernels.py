@@ -1513,6 +1513,10 @@ def warm_up() -> None:
     seeds = np.array([[0, 4, 4]], np.int64)
     spot_params = (3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
     grow_seeds((spots, spots), (spots, spots), seeds, np.ones(1), 1, spot_params)
+    rescan_blocks(
+        image, image, plane, plane, np.zeros((2, 2, 2), np.float32), np.arange(4, dtype=np.intp),
+        n, 1, 16.0, 0, 0.5, 1, 0.5,
+    )  # fmt: skip
     window = np.zeros((9, 9), np.float32)
     core = np.array([3, 6, 3, 6], np.int64)
     object_extent(window, core, 1.0, 0.5, np.ones(4, np.bool_), 0.35, 90.0)
@@ -1994,3 +1998,117 @@ def object_extent(
     if area < 1.0:
         return 0, box, 0.0, 0.0, 0.0
     return 2, box, sx / area, sy / area, np.sqrt(area)
+
+
+# --- the rescan: blocks searched again around the ego-motion's vector -------------------------
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _window_ssd(
+    prev: F32, cur: F32, y0: int, x0: int, wy: int, wx: int, n: int, radius: int
+) -> NDArray[np.float64]:
+    """(2 radius + 1)^2 squared differences of ``cur``'s n x n block at (x0, y0) against the
+    previous image's window from (wx, wy), its edge replicated beyond the image (as
+    ``cv2.matchTemplate``'s TM_SQDIFF over the replicated window gives them)."""
+    h, w = prev.shape
+    side = n + 2 * radius
+    window = np.empty((side, side), np.float32)
+    for i in range(side):
+        yy = min(max(wy + i, 0), h - 1)
+        for j in range(side):
+            window[i, j] = prev[yy, min(max(wx + j, 0), w - 1)]
+    span = 2 * radius + 1
+    ssd = np.empty((span, span), np.float64)
+    for dy in range(span):
+        for dx in range(span):
+            total = np.float32(0.0)
+            for i in range(n):
+                for j in range(n):
+                    d = cur[y0 + i, x0 + j] - window[dy + i, dx + j]
+                    total += d * d
+            ssd[dy, dx] = total
+    return ssd
+
+
+@numba.njit(cache=True, nogil=True)
+def _vertex(left: float, centre: float, right: float) -> float:
+    """Offset of the minimum of the parabola through three equally spaced values, in
+    [-0.5, 0.5]; 0 where they do not curve upwards."""
+    den = left - 2.0 * centre + right
+    return min(max(0.5 * (left - right) / den, -0.5), 0.5) if den > 0 else 0.0
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def rescan_blocks(
+    prev: F32,
+    cur: F32,
+    u: F32,
+    v: F32,
+    predicted: F32,
+    blocks: NDArray[np.intp],
+    n: int,
+    radius: int,
+    floor: float,
+    near: int,
+    gain: float,
+    apart: int,
+    distinct: float,
+) -> NDArray[np.bool_]:
+    """Search ``blocks`` (flat indices) of the (rows, cols) field ``u, v`` again, exhaustively
+    within ``radius`` px of ``predicted`` (the ego-motion's vectors), in place; True where a
+    block's vector was replaced (see ``blockflow.rescan`` for the tests a match must pass).
+    Clipped edge blocks, and blocks whose window lies more than a block beyond the image,
+    are skipped."""
+    h, w = cur.shape
+    rows, cols = u.shape
+    replaced = np.zeros((rows, cols), np.bool_)
+    reach = radius + n
+    span = 2 * radius + 1
+    for k in blocks:
+        r, c = k // cols, k % cols
+        y0, x0 = r * n, c * n
+        if y0 + n > h or x0 + n > w:
+            continue
+        # Where the ego-motion says the block was: the window's corner in the previous image.
+        wx = int(np.rint(x0 - np.float64(predicted[r, c, 0]))) - radius
+        wy = int(np.rint(y0 - np.float64(predicted[r, c, 1]))) - radius
+        if wx < -reach or wy < -reach or wx + n + 2 * radius > w + reach:
+            continue
+        if wy + n + 2 * radius > h + reach:
+            continue
+        if n == FULL:  # constant sizes: unrolled, vectorised
+            ssd = _window_ssd(prev, cur, y0, x0, wy, wx, FULL, radius)
+        else:
+            ssd = _window_ssd(prev, cur, y0, x0, wy, wx, n, radius)
+        my = mx = 0
+        for dy in range(span):
+            for dx in range(span):
+                if ssd[dy, dx] < ssd[my, mx]:
+                    my, mx = dy, dx
+        best = ssd[my, mx] + floor
+        if max(abs(mx - radius), abs(my - radius)) <= near:
+            continue
+        ego = ssd[radius, radius]  # (all finite: fastmath may assume so)
+        for dy in range(radius - 1, radius + 2):
+            for dx in range(radius - 1, radius + 2):
+                ego = min(ego, ssd[dy, dx])
+        if not best < gain * ego:
+            continue
+        if not (0 < mx < 2 * radius and 0 < my < 2 * radius):
+            continue  # at the window's edge: the true minimum may lie beyond
+        other, seen = 0.0, False  # the best match more than ``apart`` px away
+        for dy in range(span):
+            for dx in range(span):
+                if (abs(dy - my) > apart or abs(dx - mx) > apart) and (
+                    not seen or ssd[dy, dx] < other
+                ):
+                    other, seen = ssd[dy, dx], True
+        if seen and not best < distinct * other:
+            continue
+        at = ssd[my, mx]
+        sx = _vertex(ssd[my, mx - 1], at, ssd[my, mx + 1])
+        sy = _vertex(ssd[my - 1, mx], at, ssd[my + 1, mx])
+        u[r, c] = x0 - (wx + mx + sx)
+        v[r, c] = y0 - (wy + my + sy)
+        replaced[r, c] = True
+    return replaced

@@ -257,6 +257,7 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "fit_blocks",
         "edge_rows",
         "narrow_spread",
+        "rescan_blocks",
         "aperture_speed",
         "looming",
         "object_extent",
@@ -755,3 +756,76 @@ def test_fit_blocks_and_edge_rows_are_numpys_selection_and_normalisation() -> No
     px, py = nx[inlier], ny[inlier]
     cov = np.cov(np.stack([px, py]), bias=True)
     assert np.isclose(kernels.narrow_spread(nx, ny, inlier), np.sqrt(np.linalg.eigvalsh(cov)[0]))
+
+
+def _rescan_reference(
+    images: tuple[F32, F32], predicted: F32, block: tuple[int, int], n: int, radius: int
+) -> tuple[float, float] | None:
+    """One block searched again with cv2.matchTemplate over the replicated window and the
+    rescan's tests (blockflow's constants): its new vector, or None where it keeps its own."""
+    prev, cur = images
+    r, c = block
+    h, w = prev.shape
+    y0, x0 = r * n, c * n
+    wx = round(x0 - float(predicted[r, c, 0])) - radius
+    wy = round(y0 - float(predicted[r, c, 1])) - radius
+    side = n + 2 * radius
+    ys, xs = (
+        np.clip(np.arange(wy, wy + side), 0, h - 1),
+        np.clip(np.arange(wx, wx + side), 0, w - 1),
+    )
+    window = np.ascontiguousarray(prev[ys[:, None], xs[None, :]])
+    ssd = cv2.matchTemplate(window, cur[y0 : y0 + n, x0 : x0 + n], cv2.TM_SQDIFF)
+    _, _, (mx, my), _ = cv2.minMaxLoc(ssd)
+    best = float(ssd[my, mx]) + n * n
+    ego = float(ssd[radius - 1 : radius + 2, radius - 1 : radius + 2].min())
+    far = max(abs(mx - radius), abs(my - radius)) > 1
+    inside = 0 < mx < 2 * radius and 0 < my < 2 * radius
+    apart = ssd.copy()
+    apart[max(my - 2, 0) : my + 3, max(mx - 2, 0) : mx + 3] = np.inf
+    if not (far and best < 0.5 * ego and inside and best < 0.5 * float(apart.min())):
+        return None
+
+    def vertex(a: float, b: float, d: float) -> float:
+        den = a - 2.0 * b + d
+        return float(np.clip(0.5 * (a - d) / den, -0.5, 0.5)) if den > 0 else 0.0
+
+    at = float(ssd[my, mx])
+    sx = vertex(float(ssd[my, mx - 1]), at, float(ssd[my, mx + 1]))
+    sy = vertex(float(ssd[my - 1, mx]), at, float(ssd[my + 1, mx]))
+    return x0 - (wx + mx + sx), y0 - (wy + my + sy)
+
+
+def test_rescan_blocks_is_matchtemplate_and_the_rescans_tests() -> None:
+    """The compiled rescan replaces the blocks that cv2.matchTemplate and the rescan's tests
+    replace (a patch moved far from where the ego-motion says, some of them at the image's
+    edge, where the window is replicated), with the same vectors to float rounding, and
+    leaves the rest alone."""
+    n, radius = 8, 10
+    prev = _image(96, 128, seed=21, blur=1.5)
+    cur = np.asarray(np.roll(prev, (1, -2), axis=(0, 1)), np.float32)  # the background: (-2, 1)
+    cur[40:56, 48:64] = prev[33:49, 55:71]  # an object: (-7, 7)
+    cur[0:8, 0:8] = prev[5:13, 3:11]  # one at the edge
+    rows, cols = 96 // n, 128 // n
+    predicted = np.tile(np.array([-2.0, 1.0], np.float32), (rows, cols, 1))
+    predicted[2, 3] = (-2.4, 0.6)  # rounded to the nearest pixel
+    blocks = np.arange(rows * cols, dtype=np.intp)
+    u, v = predicted[..., 0].copy(), predicted[..., 1].copy()
+    replaced = kernels.rescan_blocks(
+        prev, cur, u, v, predicted, blocks, n, radius, float(n * n), 1, 0.5, 2, 0.5
+    )
+    expect = {
+        (r, c): _rescan_reference((prev, cur), predicted, (r, c), n, radius)
+        for r in range(rows)
+        for c in range(cols)
+    }
+    found = {(int(r), int(c)) for r, c in np.argwhere(replaced)}
+    assert found == {k for k, m in expect.items() if m is not None}
+    assert (5, 6) in found
+    assert (0, 0) in found
+    for (r, c), moved in expect.items():
+        if moved is not None:
+            assert abs(u[r, c] - moved[0]) < 1e-3
+            assert abs(v[r, c] - moved[1]) < 1e-3
+        else:
+            assert (u[r, c], v[r, c]) == tuple(predicted[r, c])
