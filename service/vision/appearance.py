@@ -49,7 +49,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -120,32 +120,21 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
         return ()
     cell = _CELL_PX
     win = max((cfg.ratio_window_px >> level) // cell, 1) | 1  # in cells
-    seeds: list[tuple[NDArray[Any], ...]] = []  # per top-hat: ratio, which, x, y, local mean
     resp = _Responses(_top_hats(work, side), _top_hats(work, side, vertical=True), side)
     gw, gh = -(-w // cell), -(-h // cell)
-    for which, response in enumerate(resp.line):
-        # The mean response around each pixel, on a grid of cells (a ratio test needs no more).
-        cells = cv2.resize(response, (gw, gh), interpolation=cv2.INTER_AREA)
-        local = np.asarray(cv2.blur(cells.astype(np.float32), (win, win)), np.float32)
-        bar = np.ceil(np.maximum(cfg.min_ratio * local, cfg.min_contrast))
-        # Local maxima (of their 3 x 3 neighbourhood) that reach their cell's bar, away from
-        # the edge, row by row.
-        points = kernels.seed_points(
-            response, np.minimum(bar, 255).astype(np.uint8), *_cell_maps((gh, gw), (h, w)), edge
-        )
-        if not len(points):
-            continue
-        xs, ys = points[:, 0], points[:, 1]
-        around = local[ys // cell, xs // cell]
-        ratio = (response[ys, xs] / np.maximum(around, 1.0)).astype(np.float32)
-        seeds.append((ratio, np.full(xs.size, which, np.intp), xs, ys, around))
-    if not seeds:
+    # The mean response around each pixel, on a grid of cells (a ratio test needs no more);
+    # the local maxima (of their 3 x 3 neighbourhood) that reach their cell's bar, away from
+    # the edge; the highest ratio first (ties in the order found), as many as may be grown.
+    dark_cells, bright_cells = (
+        np.asarray(cv2.resize(r, (gw, gh), interpolation=cv2.INTER_AREA), np.uint8)
+        for r in resp.line
+    )
+    chosen, floors, ratio = kernels.spot_seeds(
+        *resp.line, dark_cells, bright_cells, win, float(cfg.min_ratio), float(cfg.min_contrast),
+        *_cell_maps((gh, gw), (h, w)), edge, cell, _SEEDS_PER_CANDIDATE * cfg.max_candidates,
+    )  # fmt: skip
+    if not len(chosen):
         return ()
-    ratio, which_of, xs, ys, around = (np.concatenate(parts) for parts in zip(*seeds, strict=True))
-    # The highest ratio first (ties in the order found), as many as may be grown.
-    best = np.argsort(-ratio, kind="stable")[: _SEEDS_PER_CANDIDATE * cfg.max_candidates]
-    chosen = np.stack([which_of[best], xs[best], ys[best]], axis=1).astype(np.int64)
-    floors = np.maximum(cfg.min_contrast, cfg.min_ratio * around[best].astype(np.float64))
     index, boxes, measures = kernels.grow_seeds(
         resp.line, resp.upright, chosen, floors, cfg.max_candidates, _grow_params(resp, cfg)
     )
@@ -154,7 +143,7 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
             (int(bx), int(by), int(bw), int(bh)), (cx, cy), math.sqrt(area), span, contrast, r
         )
         for (bx, by, bw, bh), (cx, cy, area, span, contrast), r in zip(
-            boxes.tolist(), measures.tolist(), ratio[best[index]].tolist(), strict=True
+            boxes.tolist(), measures.tolist(), ratio[index].tolist(), strict=True
         )
     ]
     return tuple(_to_input(c, level) for c in found)

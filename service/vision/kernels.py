@@ -1510,6 +1510,8 @@ def warm_up() -> None:
     cells = np.zeros(9, np.intp)
     cells.flags.writeable = False  # as appearance's memo hands them over
     seed_points(spots, spots, cells, cells, 1)
+    tiles = np.zeros((2, 2), np.uint8)
+    spot_seeds(spots, spots, tiles, tiles, 3, 3.0, 12.0, cells, cells, 1, 8, 4)
     seeds = np.array([[0, 4, 4]], np.int64)
     spot_params = (3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
     grow_seeds((spots, spots), (spots, spots), seeds, np.ones(1), 1, spot_params)
@@ -1677,6 +1679,105 @@ def seed_points(
 
 
 # --- the appearance cue: one seed grown into its spot ------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def _cell_means(cells: NDArray[np.uint8], win: int) -> F32:
+    """The mean over a ``win`` x ``win`` square of cells around each cell (edges reflected
+    about the edge cell, not repeating it), as ``cv2.blur`` gives it on their float32 values:
+    the sum in float64, times the reciprocal of the area, rounded to float32."""
+    gh, gw = cells.shape
+    half = win // 2
+    scale = 1.0 / (win * win)
+    out = np.empty((gh, gw), np.float32)
+    for r in range(gh):
+        for c in range(gw):
+            total = 0.0
+            for dr in range(-half, half + 1):
+                rr = _reflect101(r + dr, gh)
+                for dc in range(-half, half + 1):
+                    total += np.float64(cells[rr, _reflect101(c + dc, gw)])
+            out[r, c] = np.float32(total * scale)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _seeds_of(
+    response: NDArray[np.uint8],
+    cells: NDArray[np.uint8],
+    win: int,
+    min_ratio: float,
+    min_contrast: float,
+    xmap: NDArray[np.intp],
+    ymap: NDArray[np.intp],
+    edge: int,
+    cell: int,
+) -> tuple[NDArray[np.intp], F32, F32]:
+    """One top-hat's seeds (``spot_seeds``): their points, ratios and local means."""
+    f32 = np.float32
+    local = _cell_means(cells, win)
+    gh, gw = local.shape
+    bar = np.empty((gh, gw), np.uint8)
+    for r in range(gh):
+        for c in range(gw):
+            b = np.ceil(max(f32(min_ratio) * local[r, c], f32(min_contrast)))
+            bar[r, c] = np.uint8(min(b, f32(255.0)))
+    points = seed_points(response, bar, xmap, ymap, edge)
+    k = points.shape[0]
+    ratio = np.empty(k, np.float32)
+    around = np.empty(k, np.float32)
+    for i in range(k):
+        x, y = points[i, 0], points[i, 1]
+        a = local[y // cell, x // cell]
+        around[i] = a
+        ratio[i] = f32(response[y, x]) / max(a, f32(1.0))
+    return points, ratio, around
+
+
+@numba.njit(cache=True, nogil=True)
+def spot_seeds(
+    dark: NDArray[np.uint8],
+    bright: NDArray[np.uint8],
+    dark_cells: NDArray[np.uint8],
+    bright_cells: NDArray[np.uint8],
+    win: int,
+    min_ratio: float,
+    min_contrast: float,
+    xmap: NDArray[np.intp],
+    ymap: NDArray[np.intp],
+    edge: int,
+    cell: int,
+    most: int,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float32]]:
+    """The appearance cue's seeds: in each top-hat (``dark``, then ``bright``), the local
+    maxima (``seed_points``) that reach ``min_ratio`` times the mean response around them (the
+    mean over ``win`` x ``win`` of the top-hat's ``cells`` means, ceiled) and
+    ``min_contrast``; the ``most`` with the highest ratio of response to that mean (at least
+    1), ties in the order found.
+
+    Returns (which top-hat, x, y) of each, the floor it is grown to (``min_ratio`` times its
+    mean, not below ``min_contrast``) and its ratio, as numpy's float32 expressions give them."""
+    pd, rd, ad = _seeds_of(dark, dark_cells, win, min_ratio, min_contrast, xmap, ymap, edge, cell)
+    pb, rb, ab = _seeds_of(
+        bright, bright_cells, win, min_ratio, min_contrast, xmap, ymap, edge, cell
+    )
+    ratio, around, points = (
+        np.concatenate((rd, rb)),
+        np.concatenate((ad, ab)),
+        np.concatenate((pd, pb)),
+    )
+    which_of = np.concatenate((np.zeros(rd.size, np.int64), np.ones(rb.size, np.int64)))
+    order = np.argsort(-ratio, kind="mergesort")[:most]  # stable: ties in the order found
+    m = order.size
+    chosen = np.empty((m, 3), np.int64)
+    floors = np.empty(m, np.float64)
+    ratios = np.empty(m, np.float32)
+    for j in range(m):
+        i = order[j]
+        chosen[j, 0], chosen[j, 1], chosen[j, 2] = which_of[i], points[i, 0], points[i, 1]
+        floors[j] = max(min_contrast, min_ratio * np.float64(around[i]))
+        ratios[j] = ratio[i]
+    return chosen, floors, ratios
 
 
 @numba.njit(cache=True, nogil=True)

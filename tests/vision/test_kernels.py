@@ -258,6 +258,7 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "edge_rows",
         "narrow_spread",
         "rescan_blocks",
+        "spot_seeds",
         "aperture_speed",
         "looming",
         "object_extent",
@@ -829,3 +830,38 @@ def test_rescan_blocks_is_matchtemplate_and_the_rescans_tests() -> None:
             assert abs(v[r, c] - moved[1]) < 1e-3
         else:
             assert (u[r, c], v[r, c]) == tuple(predicted[r, c])
+
+
+def test_spot_seeds_are_opencvs_blur_and_numpys_ratio_order() -> None:
+    """The compiled seeds of both top-hats: the local maxima that reach min_ratio times the
+    mean response around them (cv2.blur of the cells) and min_contrast, the highest ratio
+    first (ties in the order found), with their floors and ratios, as the OpenCV and numpy
+    expressions give them, to the bit."""
+    rng = np.random.default_rng(9)
+    h, w, cell, win, edge, most = 120, 160, 8, 3, 6, 24
+    gh, gw = h // cell, w // cell
+    responses = [
+        np.asarray(cv2.GaussianBlur((rng.random((h, w)) ** 8 * 255).astype(np.uint8), (3, 3), 0.8))
+        for _ in range(2)
+    ]
+    cells = [np.asarray(cv2.resize(r, (gw, gh), interpolation=cv2.INTER_AREA)) for r in responses]
+    maps = _cell_maps((gh, gw), (h, w))
+    chosen, floors, ratios = kernels.spot_seeds(
+        *responses, *cells, win, 3.0, 12.0, *maps, edge, cell, most
+    )
+    parts = []
+    for which, (response, c) in enumerate(zip(responses, cells, strict=True)):
+        local = np.asarray(cv2.blur(c.astype(np.float32), (win, win)), np.float32)
+        bar = np.ceil(np.maximum(3.0 * local, 12.0))
+        points = kernels.seed_points(response, np.minimum(bar, 255).astype(np.uint8), *maps, edge)
+        xs, ys = points[:, 0], points[:, 1]
+        around = local[ys // cell, xs // cell]
+        ratio = (response[ys, xs] / np.maximum(around, 1.0)).astype(np.float32)
+        parts.append((ratio, np.full(xs.size, which), xs, ys, around))
+    ratio, which_of, xs, ys, around = (np.concatenate(p) for p in zip(*parts, strict=True))
+    best = np.argsort(-ratio, kind="stable")[:most]
+    assert len(best) == most
+    assert np.array_equal(chosen, np.stack([which_of[best], xs[best], ys[best]], axis=1))
+    assert np.array_equal(floors, np.maximum(12.0, 3.0 * around[best].astype(np.float64)))
+    assert np.array_equal(ratios, ratio[best])
+    assert {0, 1} <= set(chosen[:, 0].tolist())
