@@ -1347,6 +1347,97 @@ def _robust_weights(
 
 
 @numba.njit(cache=True, nogil=True)
+def _homography_normals(
+    ata: NDArray[np.float64],
+    atb: NDArray[np.float64],
+    w: NDArray[np.float64],
+    nx: NDArray[np.float64],
+    ny: NDArray[np.float64],
+    npx: NDArray[np.float64],
+    npy: NDArray[np.float64],
+) -> None:
+    """The points' part of the homography's normal equations (the upper triangle), added to
+    ``ata`` and ``atb``: what ``fit_model``'s loop over ``_rows`` adds, to the bit (each sum
+    in the same order, its exactly-zero terms left out), with the rows as plain numbers."""
+    a00 = a01 = a02 = a06 = a07 = a11 = a12 = a16 = a17 = a22 = a26 = a27 = 0.0
+    a36 = a37 = a46 = a47 = a56 = a57 = a66 = a67 = a77 = 0.0
+    b0 = b1 = b2 = b3 = b4 = b5 = b6 = b7 = 0.0
+    for i in range(nx.size):
+        wi = w[i]
+        if wi == 0.0:
+            continue
+        x, y, px, py = nx[i], ny[i], npx[i], npy[i]
+        # rx = (x, y, 1, 0, 0, 0, -x px, -y px), ry = (0, 0, 0, x, y, 1, -x py, -y py)
+        x6, x7, y6, y7 = -x * px, -y * px, -x * py, -y * py
+        w0, w1, w2 = wi * x, wi * y, wi * 1.0  # wi * rx[r] for r < 3 (= wi * ry[r + 3])
+        w6x, w7x, w6y, w7y = wi * x6, wi * x7, wi * y6, wi * y7
+        b0 += w0 * px
+        b1 += w1 * px
+        b2 += w2 * px
+        b3 += w0 * py
+        b4 += w1 * py
+        b5 += w2 * py
+        b6 += w6x * px + w6y * py
+        b7 += w7x * px + w7y * py
+        a00 += w0 * x
+        a01 += w0 * y
+        a02 += w0 * 1.0
+        a06 += w0 * x6
+        a07 += w0 * x7
+        a11 += w1 * y
+        a12 += w1 * 1.0
+        a16 += w1 * x6
+        a17 += w1 * x7
+        a22 += w2 * 1.0
+        a26 += w2 * x6
+        a27 += w2 * x7
+        a36 += w0 * y6
+        a37 += w0 * y7
+        a46 += w1 * y6
+        a47 += w1 * y7
+        a56 += w2 * y6
+        a57 += w2 * y7
+        a66 += w6x * x6 + w6y * y6
+        a67 += w6x * x7 + w6y * y7
+        a77 += w7x * x7 + w7y * y7
+    atb[0] += b0
+    atb[1] += b1
+    atb[2] += b2
+    atb[3] += b3
+    atb[4] += b4
+    atb[5] += b5
+    atb[6] += b6
+    atb[7] += b7
+    ata[0, 0] += a00
+    ata[0, 1] += a01
+    ata[0, 2] += a02
+    ata[0, 6] += a06
+    ata[0, 7] += a07
+    ata[1, 1] += a11
+    ata[1, 2] += a12
+    ata[1, 6] += a16
+    ata[1, 7] += a17
+    ata[2, 2] += a22
+    ata[2, 6] += a26
+    ata[2, 7] += a27
+    ata[3, 3] += a00  # the same products as the x rows' block
+    ata[3, 4] += a01
+    ata[3, 5] += a02
+    ata[3, 6] += a36
+    ata[3, 7] += a37
+    ata[4, 4] += a11
+    ata[4, 5] += a12
+    ata[4, 6] += a46
+    ata[4, 7] += a47
+    ata[5, 5] += a22
+    ata[5, 6] += a56
+    ata[5, 7] += a57
+    ata[6, 6] += a66
+    ata[6, 7] += a67
+    ata[7, 7] += a77
+
+
+@numba.njit(cache=True, nogil=True)
 def fit_model(
     nx: NDArray[np.float64],
     ny: NDArray[np.float64],
@@ -1395,16 +1486,19 @@ def fit_model(
     for _ in range(iterations):
         ata[:] = 0.0
         atb[:] = 0.0
-        for i in range(n):
-            wi = w[i]
-            if wi == 0.0:
-                continue
-            bx, by = _rows(params, nx[i], ny[i], npx[i], npy[i], rx, ry)
-            for r in range(params):
-                wx, wy = wi * rx[r], wi * ry[r]
-                atb[r] += wx * bx + wy * by
-                for c in range(r, params):  # the upper triangle; mirrored below
-                    ata[r, c] += wx * rx[c] + wy * ry[c]
+        if params == 8:  # the usual model, its rows' zeros skipped
+            _homography_normals(ata, atb, w, nx, ny, npx, npy)
+        else:
+            for i in range(n):
+                wi = w[i]
+                if wi == 0.0:
+                    continue
+                bx, by = _rows(params, nx[i], ny[i], npx[i], npy[i], rx, ry)
+                for r in range(params):
+                    wx, wy = wi * rx[r], wi * ry[r]
+                    atb[r] += wx * bx + wy * by
+                    for c in range(r, params):  # the upper triangle; mirrored below
+                        ata[r, c] += wx * rx[c] + wy * ry[c]
         for j in range(m):
             wj = we[j]
             if wj == 0.0:
