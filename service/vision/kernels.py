@@ -1613,6 +1613,8 @@ def warm_up() -> None:
         image, image, plane, plane, np.zeros((2, 2, 2), np.float32), np.arange(4, dtype=np.intp),
         n, 1, 16.0, 0, 0.5, 1, 0.5,
     )  # fmt: skip
+    spots_at = np.zeros((2, 2), np.float64)
+    associate(spots_at, spots_at, np.ones(2))
     window = np.zeros((9, 9), np.float32)
     core = np.array([3, 6, 3, 6], np.int64)
     object_extent(window, core, 1.0, 0.5, np.ones(4, np.bool_), 0.35, 90.0)
@@ -2307,3 +2309,39 @@ def rescan_blocks(
         v[r, c] = y0 - (wy + my + sy)
         replaced[r, c] = True
     return replaced
+
+
+# --- association of points to predictions --------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def associate(
+    predicted: NDArray[np.float64], found: NDArray[np.float64], gate: NDArray[np.float64]
+) -> NDArray[np.int64]:
+    """(k, 2) pairs (predicted index, found index): greedy, nearest first (ties in the order
+    of the predicted index, then the found one), each found point (m, 2) at most once, each
+    inside its prediction's (n, 2) ``gate`` (n,)."""
+    n, m = predicted.shape[0], found.shape[0]
+    pairs = np.empty((n * m, 2), np.int64)
+    dist = np.empty(n * m, np.float64)
+    k = 0
+    for i in range(n):
+        for j in range(m):
+            d = np.hypot(found[j, 0] - predicted[i, 0], found[j, 1] - predicted[i, 1])
+            if d <= gate[i]:
+                pairs[k, 0], pairs[k, 1] = i, j
+                dist[k] = d
+                k += 1
+    order = np.argsort(dist[:k], kind="mergesort")
+    taken_p = np.zeros(n, np.bool_)
+    taken_f = np.zeros(m, np.bool_)
+    out = np.empty((min(n, m), 2), np.int64)
+    t = 0
+    for q in order:
+        i, j = pairs[q, 0], pairs[q, 1]
+        if taken_p[i] or taken_f[j]:
+            continue
+        taken_p[i] = taken_f[j] = True
+        out[t, 0], out[t, 1] = i, j
+        t += 1
+    return out[:t]

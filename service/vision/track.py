@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from service.config import TrackConfig
 from service.messages import Detection, Track
+from service.vision import kernels
 from service.vision.extent import block_size_px
 from service.vision.numeric import inverse
 
@@ -121,20 +122,15 @@ def _slope(points: tuple[tuple[int, float], ...]) -> float:
 
 def associate(predicted: F64, found: F64, gate: F64) -> dict[int, int]:
     """Greedy nearest-first association of ``found`` points (m, 2) to ``predicted`` ones
-    (n, 2), each inside its own ``gate`` (n,): {predicted index: found index}."""
-    dist = np.hypot(
-        found[None, :, 0] - predicted[:, None, 0], found[None, :, 1] - predicted[:, None, 1]
+    (n, 2), each inside its own ``gate`` (n,): {predicted index: found index}; ties go to the
+    lower predicted index, then the lower found one (``kernels.associate``)."""
+    c = np.ascontiguousarray
+    pairs = kernels.associate(
+        c(predicted, np.float64).reshape(-1, 2),
+        c(found, np.float64).reshape(-1, 2),
+        c(gate, np.float64).reshape(-1),
     )
-    pi_s, fi_s = np.nonzero(dist <= gate[:, None])
-    matched: dict[int, int] = {}
-    used: set[int] = set()
-    for k in np.argsort(dist[pi_s, fi_s], kind="stable").tolist():
-        pi, fi = int(pi_s[k]), int(fi_s[k])
-        if pi in matched or fi in used:
-            continue
-        matched[pi] = fi
-        used.add(fi)
-    return matched
+    return {int(p): int(f) for p, f in pairs.tolist()}
 
 
 def _public(t: _TrackState, fps: float) -> Track:

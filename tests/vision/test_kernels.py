@@ -259,6 +259,7 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "narrow_spread",
         "rescan_blocks",
         "spot_seeds",
+        "associate",
         "aperture_speed",
         "looming",
         "object_extent",
@@ -865,3 +866,23 @@ def test_spot_seeds_are_opencvs_blur_and_numpys_ratio_order() -> None:
     assert np.array_equal(floors, np.maximum(12.0, 3.0 * around[best].astype(np.float64)))
     assert np.array_equal(ratios, ratio[best])
     assert {0, 1} <= set(chosen[:, 0].tolist())
+
+
+def test_associate_is_the_greedy_nearest_first_of_numpys_stable_sort() -> None:
+    """The compiled association pairs what a stable sort of all in-gate distances (numpy)
+    and a greedy pass give, ties included (points on a grid: many equal distances)."""
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        n, m = int(rng.integers(1, 12)), int(rng.integers(1, 12))
+        pred = rng.integers(0, 6, (n, 2)).astype(np.float64)
+        found = rng.integers(0, 6, (m, 2)).astype(np.float64)
+        gate = rng.uniform(0.5, 3.0, n)
+        dist = np.hypot(found[None, :, 0] - pred[:, None, 0], found[None, :, 1] - pred[:, None, 1])
+        pi_s, fi_s = np.nonzero(dist <= gate[:, None])
+        expect: dict[int, int] = {}
+        for k in np.argsort(dist[pi_s, fi_s], kind="stable").tolist():
+            p, f = int(pi_s[k]), int(fi_s[k])
+            if p not in expect and f not in expect.values():
+                expect[p] = f
+        got = {int(p): int(f) for p, f in kernels.associate(pred, found, gate).tolist()}
+        assert got == expect
