@@ -1798,6 +1798,32 @@ def _cell_means(cells: NDArray[np.uint8], win: int) -> F32:
 
 
 @numba.njit(cache=True, nogil=True)
+def _smallest_first(keys: NDArray[np.floating], most: int) -> NDArray[np.intp]:
+    """The indices of the ``most`` smallest ``keys`` (NaN-free), smallest first, ties in index
+    order: what a stable argsort's first ``most`` are (one pass, each key inserted into the
+    kept few: cheap for a few dozen, and far cheaper to compile than a sort)."""
+    n = keys.size
+    most = max(min(most, n), 0)
+    kept = np.empty(most, np.intp)
+    if most == 0:
+        return kept
+    count = 0
+    for i in range(n):
+        key = keys[i]
+        if count == most and not key < keys[kept[count - 1]]:
+            continue  # no smaller than the largest kept (a tie goes to the earlier)
+        at = count if count < most else most - 1
+        while at > 0 and key < keys[kept[at - 1]]:
+            if at < most:
+                kept[at] = kept[at - 1]
+            at -= 1
+        kept[at] = i
+        if count < most:
+            count += 1
+    return kept[:count]
+
+
+@numba.njit(cache=True, nogil=True)
 def _seeds_of(
     response: NDArray[np.uint8],
     cells: NDArray[np.uint8],
@@ -1863,7 +1889,7 @@ def spot_seeds(
         np.concatenate((pd, pb)),
     )
     which_of = np.concatenate((np.zeros(rd.size, np.int64), np.ones(rb.size, np.int64)))
-    order = np.argsort(-ratio, kind="mergesort")[:most]  # stable: ties in the order found
+    order = _smallest_first(-ratio, most)  # the highest ratio first, ties in the order found
     m = order.size
     chosen = np.empty((m, 3), np.int64)
     floors = np.empty(m, np.float64)
@@ -1879,7 +1905,7 @@ def spot_seeds(
 @numba.njit(cache=True, nogil=True)
 def _quantile_below(values: NDArray[np.float64], q: float) -> float:
     """The ``q`` quantile of ``values``, nearest below (the k-th smallest, k = q (n - 1))."""
-    return float(np.sort(values)[int(q * (values.size - 1))])
+    return float(_select(values.copy(), int(q * (values.size - 1))))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -2082,17 +2108,42 @@ def grow_seeds(
 
 
 @numba.njit(cache=True, nogil=True)
+def _select(values: NDArray[np.floating], k: int) -> np.floating:
+    """The k-th smallest of ``values`` (NaN-free), found by partitioning them in place (Hoare's
+    selection): afterwards none before position k is larger and none after it smaller."""
+    lo, hi = 0, values.size - 1
+    while lo < hi:
+        pivot = values[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while values[i] < pivot:
+                i += 1
+            while values[j] > pivot:
+                j -= 1
+            if i <= j:
+                values[i], values[j] = values[j], values[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return values[k]
+
+
+@numba.njit(cache=True, nogil=True)
 def _percentile_f32(values: F32, q: float) -> np.float32:
     """numpy's default (linear) percentile of a non-empty float32 array, in float32 as numpy
-    interpolates it (``numeric.percentile``), to the bit: NaN-free input."""
+    interpolates it (``numeric.percentile``), to the bit: NaN-free input (reordered)."""
     n = values.size
     virtual = (n - 1) * (q / 100.0)
     if virtual >= n - 1:
         return values.max()
     below = min(int(np.floor(virtual)), n - 1)
-    part = np.partition(values, below)  # a selection, not a sort: O(n)
-    a = part[below]
-    b = part[below + 1 :].min()  # the next in order (below < n - 1 here)
+    a = _select(values, below)  # a selection, not a sort: O(n)
+    b = values[below + 1 :].min()  # the next in order (below < n - 1 here)
     t = virtual - below
     step = np.float32(b - a)
     if t >= 0.5:
@@ -2332,7 +2383,7 @@ def associate(
                 pairs[k, 0], pairs[k, 1] = i, j
                 dist[k] = d
                 k += 1
-    order = np.argsort(dist[:k], kind="mergesort")
+    order = _smallest_first(dist[:k], k)
     taken_p = np.zeros(n, np.bool_)
     taken_f = np.zeros(m, np.bool_)
     out = np.empty((min(n, m), 2), np.int64)

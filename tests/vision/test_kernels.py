@@ -886,3 +886,16 @@ def test_associate_is_the_greedy_nearest_first_of_numpys_stable_sort() -> None:
                 expect[p] = f
         got = {int(p): int(f) for p, f in kernels.associate(pred, found, gate).tolist()}
         assert got == expect
+
+
+def test_selection_and_smallest_first_are_numpys_sort() -> None:
+    """The kernels' selection gives the k-th smallest (numpy's sort), the smallest-first
+    indices a stable argsort's first few, ties (repeated values) included."""
+    rng = np.random.default_rng(12)
+    for n in (1, 2, 7, 64, 301):
+        values = rng.integers(0, 9, n).astype(np.float32)
+        for k in {0, n // 2, n - 1}:
+            assert kernels._select(values.copy(), k) == np.sort(values)[k]
+        for most in (1, 5, n, n + 3):
+            expect = np.argsort(values, kind="stable")[:most]
+            assert np.array_equal(kernels._smallest_first(values, most), expect)
