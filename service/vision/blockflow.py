@@ -76,6 +76,9 @@ class BlockFlow:
     # (rows, cols, 2): each block's own vector before the fill from its neighbours (a weak
     # block's measure across its edge is its own; the fill has the neighbours'); None: as u, v
     raw: F32 | None = None
+    # the current image's pyramid, finest first (``block_flow``'s levels): the next frame's
+    # previous pyramid, so that each image is reduced once; None where not computed
+    pyramid: tuple[F32, ...] | None = None
 
     @property
     def vectors(self) -> F32:
@@ -482,6 +485,14 @@ def _check_field(name: str, field: F32 | None, rows: int, cols: int) -> F32 | No
     return out if finite.all() else _f32(np.where(finite, out, 0.0))
 
 
+def pyramid(image: F32, levels: int) -> tuple[F32, ...]:
+    """``image`` and its ``levels`` - 1 reductions by cv2.pyrDown, finest first."""
+    out = [image]
+    for _ in range(levels - 1):
+        out.append(_f32(cv2.pyrDown(out[-1])))
+    return tuple(out)
+
+
 def block_flow(
     prev: F32,
     cur: F32,
@@ -489,13 +500,16 @@ def block_flow(
     *,
     prior: F32 | None = None,
     predicted: F32 | None = None,
+    prev_pyramid: tuple[F32, ...] | None = None,
 ) -> BlockFlow:
     """Flow of ``cur`` against ``prev`` (same-shape float32 working images).
 
     ``prior`` is last frame's (rows, cols, 2) result and ``predicted`` the global-motion
     prediction for this frame, both in working pixels; either may be None (first frame,
-    no valid ego-motion). Raises ValueError, naming the input, for a wrong type, dtype or
-    shape, mismatched or too-small images.
+    no valid ego-motion). ``prev_pyramid`` is last frame's result's ``pyramid``: where it is
+    ``prev``'s (its first level that very array, as many levels), it is used as it is, not
+    computed again. Raises ValueError, naming the input, for a wrong type, dtype or shape,
+    mismatched or too-small images.
     """
     prev = _check_image("prev", prev)
     cur = _check_image("cur", cur)
@@ -510,10 +524,10 @@ def block_flow(
     predicted = _check_field("predicted", predicted, rows, cols)
 
     levels = max(1, min(cfg.levels, int(np.log2(min(h, w) / (2 * n))) + 1))
-    pyr_cur, pyr_prev = [cur], [prev]
-    for _ in range(levels - 1):
-        pyr_cur.append(_f32(cv2.pyrDown(pyr_cur[-1])))
-        pyr_prev.append(_f32(cv2.pyrDown(pyr_prev[-1])))
+    pyr_cur = pyramid(cur, levels)
+    if prev_pyramid is None or len(prev_pyramid) != levels or prev_pyramid[0] is not prev:
+        prev_pyramid = pyramid(prev, levels)
+    pyr_prev = prev_pyramid
 
     sub = np.zeros((1, 1, 2), np.float32)
     for level in range(levels - 1, -1, -1):
@@ -551,7 +565,8 @@ def block_flow(
                 alternatives.append(_median_vector(vec))
         alternatives = _distinct(vec, alternatives)
         if level == 0:
-            return _finest(lv, vec, alternatives, cfg, shape=(h, w), limit=limit)
+            flow = _finest(lv, vec, alternatives, cfg, shape=(h, w), limit=limit)
+            return replace(flow, pyramid=pyr_cur)
         vec, sad, around, settled = diamond_blocks(
             lv.cur, lv.prev, vec, lv.stacked(alternatives), n, cfg.refine_radius_px, limit
         )

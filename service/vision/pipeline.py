@@ -182,8 +182,15 @@ class FlowEstimator:
             return _empty_flow(
                 frame_id, t_capture, (h, w), pre.image.shape, block_px=fc.block_px, scale=pre.scale
             )
-        prior = self._last.vectors if self._last is not None else None
-        bf = block_flow(self._prev, pre.image, fc, prior=prior, predicted=self._predicted)
+        last = self._last
+        bf = block_flow(
+            self._prev,
+            pre.image,
+            fc,
+            prior=last.vectors if last is not None else None,
+            predicted=self._predicted,
+            prev_pyramid=last.pyramid if last is not None else None,
+        )
         field = _to_field(bf, frame_id, t_capture, (h, w), pre.scale)
         edges = None
         if self._cfg.egomotion.edges:  # their normal flow in input-frame px, as the field's

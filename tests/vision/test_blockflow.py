@@ -187,6 +187,34 @@ def test_predicted_follows_motion_beyond_search_range() -> None:
     assert float(np.median(_errors(found, 0.0, dy)[1:-4, 1:-1])) < 0.1
 
 
+def test_the_previous_pyramid_is_taken_as_it_is_when_it_is_the_previous_images() -> None:
+    """Each flow carries its image's pyramid; handed to the next pair it is used as it is (the
+    same flow to the bit as reducing the image again), and one that is not the previous
+    image's (another array first, or too few levels) is reduced again, not trusted."""
+    scene = _texture(96, 128, seed=5)
+    first, second = _pair(scene, 1.5, -0.5, 96, 128)
+    _, third = _pair(scene, 3.0, -1.0, 96, 128)
+    a = block_flow(first, second, CFG)
+    assert a.pyramid is not None
+    assert a.pyramid[0] is second
+    assert [p.shape for p in a.pyramid] == [(96, 128), (48, 64), (24, 32)]
+    fresh = block_flow(second, third, CFG)
+    reused = block_flow(second, third, CFG, prev_pyramid=a.pyramid)
+    wrong_first = (second.copy() + 50.0, *a.pyramid[1:])
+    wrong_levels = (a.pyramid[0], np.zeros((48, 64), np.float32) + 50.0)
+    bogus = (
+        block_flow(second, third, CFG, prev_pyramid=wrong_first),
+        block_flow(second, third, CFG, prev_pyramid=wrong_levels),
+    )
+    for other in (reused, *bogus):
+        for name in ("u", "v", "weight", "sad"):
+            assert np.array_equal(getattr(fresh, name), getattr(other, name)), name
+    # A pyramid that is taken matters: the coarse levels' content decides the coarse search.
+    taken = (a.pyramid[0], *(np.zeros_like(p) for p in a.pyramid[1:]))
+    misled = block_flow(second, third, CFG, prev_pyramid=taken)
+    assert not np.array_equal(fresh.u, misled.u)
+
+
 @pytest.mark.parametrize("method", ["parabola", "equiangular", "none"])
 def test_sad_fit_methods_recover_a_shift(method: str) -> None:
     """The SAD-minimum fits (and no sub-pixel step) find an integer shift too."""
