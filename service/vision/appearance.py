@@ -412,11 +412,11 @@ def watch(
             held = 0
         out[i] = seen._replace(streak=streak, held=held)
     detections: list[Detection] = []
-    for k in slots:
-        if not isinstance(k, int):
-            detections.append(k)
-        elif out[k].streak >= cfg.promote_frames or out[k].held > 0:
-            detections.append(_detection(out[k]))
+    for slot in slots:
+        if not isinstance(slot, int):
+            detections.append(slot)
+        elif out[slot].streak >= cfg.promote_frames or out[slot].held > 0:
+            detections.append(_detection(out[slot]))
     next_id = state.next_id
     taken = set(matched.values())
     for ci, c in enumerate(candidates):

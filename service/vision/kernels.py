@@ -1330,7 +1330,7 @@ def narrow_spread(
     cxx, cyy, cxy = cxx / n, cyy / n, cxy / n
     half_tr = 0.5 * (cxx + cyy)
     disc = np.sqrt(max(0.25 * (cxx - cyy) ** 2 + cxy * cxy, 0.0))
-    return np.sqrt(max(half_tr - disc, 0.0))
+    return float(np.sqrt(max(half_tr - disc, 0.0)))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1581,12 +1581,12 @@ def warm_up() -> None:
     line32.flags.writeable = False  # as the pipeline's memo hands the centres over
     for matrix in (np.eye(3), fixed):
         residual_field(matrix, plane32, plane32, line32, line32, 4.0, 8, 8, 0.9)
-    grid = np.zeros((2, 2, 2), np.int32)
-    grid_vectors(grid.astype(np.float32), 2, 2, 2.0, 2)
-    beyond(grid, grid, 1, grid)
-    odd_neighbour(grid)
+    ivec = np.zeros((2, 2, 2), np.int32)
+    grid_vectors(ivec.astype(np.float32), 2, 2, 2.0, 2)
+    beyond(ivec, ivec, 1, ivec)
+    odd_neighbour(ivec)
     plane = np.zeros((2, 2), np.float32)
-    parabola_subpixel(grid, plane, np.zeros((4, 2, 2), np.float32), plane > 0)
+    parabola_subpixel(ivec, plane, np.zeros((4, 2, 2), np.float32), plane > 0)
     inside_weight(plane, plane, 4, 8, 8)
     principal_axes(np.zeros((2, 2, 3), np.float32))
     aperture_speed(plane, plane, np.zeros((2, 2, 3), np.float32), 0.1, plane)
@@ -2130,7 +2130,8 @@ def _select(values: NDArray[np.floating], k: int) -> np.floating:
             lo = i
         else:
             break
-    return values[k]
+    found: np.floating = values[k]
+    return found
 
 
 @numba.njit(cache=True, nogil=True)
@@ -2140,7 +2141,8 @@ def _percentile_f32(values: F32, q: float) -> np.float32:
     n = values.size
     virtual = (n - 1) * (q / 100.0)
     if virtual >= n - 1:
-        return values.max()
+        top: np.float32 = values.max()
+        return top
     below = min(int(np.floor(virtual)), n - 1)
     a = _select(values, below)  # a selection, not a sort: O(n)
     b = values[below + 1 :].min()  # the next in order (below < n - 1 here)
@@ -2239,7 +2241,8 @@ def object_extent(
                         near = True
             if not near:
                 continue
-            cover = min(max(np.float32(diff[y, x] / contrast), np.float32(0.0)), np.float32(1.0))
+            ratio = np.float32(diff[y, x] / contrast)
+            cover = 0.0 if ratio < 0.0 else 1.0 if ratio > 1.0 else float(ratio)
             area += cover
             sx += cover * x
             sy += cover * y
