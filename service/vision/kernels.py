@@ -40,7 +40,17 @@ def _fetch(tile: F32, prev: F32, x: float, y: float, th: int, tw: int) -> None:
     """``prev`` sampled on the unit grid whose first pixel is at (x, y) into the first th x tw
     of ``tile``: bilinear, its edge replicated beyond its border (as OpenCV 5's cv2.remap with
     INTER_LINEAR and BORDER_REPLICATE and float maps). One sub-pixel offset serves the whole
-    tile."""
+    tile. A whole block's tile with its one-pixel rim (``FULL`` + 2 a side) runs code compiled
+    with that size (unrolled and vectorised)."""
+    if th == FULL + 2 and tw == FULL + 2:
+        _fetch_body(tile, prev, x, y, FULL + 2, FULL + 2)
+    else:
+        _fetch_body(tile, prev, x, y, th, tw)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _fetch_body(tile: F32, prev: F32, x: float, y: float, th: int, tw: int) -> None:
+    """``_fetch``'s work, inlined with the sizes constant where they are."""
     h, w = prev.shape
     fx = np.floor(x)
     fy = np.floor(y)
@@ -75,7 +85,17 @@ def _fetch(tile: F32, prev: F32, x: float, y: float, th: int, tw: int) -> None:
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
 def _sad_at(cur: F32, prev: F32, x0: int, y0: int, ny: int, nx: int, u: int, v: int) -> float:
-    """Mean |cur - prev displaced by the integer (u, v)| over a block's ny x nx real pixels."""
+    """Mean |cur - prev displaced by the integer (u, v)| over a block's ny x nx real pixels.
+    A whole ``FULL`` x ``FULL`` block runs code compiled with that size (unrolled and
+    vectorised)."""
+    if ny == FULL and nx == FULL:
+        return _sad_body(cur, prev, x0, y0, FULL, FULL, u, v)
+    return _sad_body(cur, prev, x0, y0, ny, nx, u, v)
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _sad_body(cur: F32, prev: F32, x0: int, y0: int, ny: int, nx: int, u: int, v: int) -> float:
+    """``_sad_at``'s work, inlined with the sizes constant where they are."""
     h, w = prev.shape
     total = np.float32(0.0)
     if x0 - u >= 0 and y0 - v >= 0 and x0 - u + nx <= w and y0 - v + ny <= h:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import cv2
 import numpy as np
 import pytest
@@ -138,7 +140,8 @@ def test_diamond_lets_a_winning_candidate_skip_the_first_move() -> None:
 
 def test_fetch_is_bilinear_with_the_edge_replicated() -> None:
     """A sub-pixel fetch is the bilinear interpolation of the previous image, its edge
-    replicated beyond its border (a plain reference, point by point)."""
+    replicated beyond its border (a plain reference, point by point): a whole block's tile
+    with its rim (10 x 10: the code compiled with that size) and another size alike."""
     prev = _image(40, 50, seed=7).astype(np.float64)
     h, w = prev.shape
 
@@ -151,11 +154,15 @@ def test_fetch_is_bilinear_with_the_edge_replicated() -> None:
         bottom = (1 - ax) * prev[ys[1], xs[0]] + ax * prev[ys[1], xs[1]]
         return float((1 - ay) * top + ay * bottom)
 
-    for x, y in ((10.3, 7.6), (-3.25, 12.5), (44.9, 35.2)):
-        tile = np.empty((10, 10), np.float32)
-        kernels._fetch(tile, prev.astype(np.float32), x, y, 10, 10)
-        ref = np.array([[at(x + j, y + i) for j in range(10)] for i in range(10)])
-        assert np.abs(tile - ref).max() < 1e-3
+    for (th, tw), (x, y) in itertools.product(
+        ((10, 10), (6, 9)), ((10.3, 7.6), (-3.25, 12.5), (44.9, 35.2))
+    ):
+        tile = np.full((10, 10), -1.0, np.float32)
+        kernels._fetch(tile, prev.astype(np.float32), x, y, th, tw)
+        ref = np.array([[at(x + j, y + i) for j in range(tw)] for i in range(th)])
+        assert np.abs(tile[:th, :tw] - ref).max() < 1e-3
+        assert np.all(tile[th:] == -1.0)  # only the first th x tw are written
+        assert np.all(tile[:, tw:] == -1.0)
 
 
 def test_refine_recovers_a_subpixel_shift_and_never_ends_above_the_winner() -> None:
