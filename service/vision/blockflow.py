@@ -233,31 +233,18 @@ def edge_normals(flow: BlockFlow, cfg: FlowConfig, below: float) -> EdgeNormals:
     empty = np.zeros(0, np.float32)
     if flow.tensor is None:
         return EdgeNormals(np.zeros(0, np.intp), empty, empty, empty, empty)
-    t = flow.tensor
-    lam_max, lam_min, ex, ey = principal_axes(t)
     vec = flow.raw if flow.raw is not None else flow.vectors
-    u, v = vec[..., 0], vec[..., 1]
+    c = np.ascontiguousarray
+    u, v = c(vec[..., 0], np.float32), c(vec[..., 1], np.float32)
     n = flow.block_px
-    weight = (
-        _texture_weight(lam_max, cfg)
-        * _real_fraction(flow.shape, n)
-        * _inside_weight(flow.shape, n, u, v)
-    )
-    edge = (
-        (flow.weight < below)
-        & (lam_min < _EDGE_ANISOTROPY * lam_max)
-        & (weight >= _EDGE_MIN_WEIGHT)
-        & np.isfinite(u)
-        & np.isfinite(v)
-    )
-    # The outermost blocks: content entering the view, and the pyramid's replicated border,
-    # make edges there that did not move with the scene.
-    edge[0, :] = edge[-1, :] = False
-    edge[:, 0] = edge[:, -1] = False
-    flat = np.flatnonzero(edge)
-    e = edge.ravel()
-    normal = (ex * u + ey * v).ravel()[e]
-    return EdgeNormals(flat, ex.ravel()[e], ey.ravel()[e], _f32(normal), _f32(weight.ravel()[e]))
+    # The outermost blocks are left out: content entering the view, and the pyramid's
+    # replicated border, make edges there that did not move with the scene.
+    flat, ex, ey, normal, weight = kernels.edge_blocks(
+        c(flow.tensor, np.float32), u, v, c(flow.weight, np.float32),
+        _real_fraction(flow.shape, n), _inside_weight(flow.shape, n, u, v),
+        (below, _EDGE_ANISOTROPY, cfg.texture_floor**2, _EDGE_MIN_WEIGHT),
+    )  # fmt: skip
+    return EdgeNormals(flat, ex, ey, normal, weight)
 
 
 def _texture_weight(lam: F32, cfg: FlowConfig) -> F32:

@@ -717,6 +717,59 @@ def _axes(
 
 
 @numba.njit(cache=True, nogil=True)
+def edge_blocks(
+    tensor: F32,
+    u: F32,
+    v: F32,
+    weight: F32,
+    frac: F32,
+    inside: F32,
+    limits: tuple[float, float, float, float],
+) -> tuple[NDArray[np.intp], F32, F32, F32, F32]:
+    """The inner blocks (not the outermost ring) whose ``weight`` is under ``below`` and whose
+    texture (``tensor``'s principal axes, as ``principal_axes`` gives them) is an edge:
+    lambda_min under ``anisotropy`` times lambda_max, and lambda_max / (lambda_max + ``floor2``)
+    times ``frac`` times ``inside`` at least ``least``, their vector (``u``, ``v``) finite.
+    ``limits`` is (below, anisotropy, floor2, least).
+
+    Returns their flat grid indices (row by row), the unit normal (ex, ey), their vector's
+    component along it and that weight; in float32, as numpy's elementwise expressions give
+    them (the limits taken as float32, as numpy takes a Python float beside a float32 array).
+    """
+    below = np.float32(limits[0])
+    anisotropy = np.float32(limits[1])
+    floor2 = np.float32(limits[2])
+    least = np.float32(limits[3])
+    rows, cols = weight.shape
+    flat = np.empty(rows * cols, np.intp)
+    ex_out = np.empty(rows * cols, np.float32)
+    ey_out = np.empty(rows * cols, np.float32)
+    normal = np.empty(rows * cols, np.float32)
+    wt = np.empty(rows * cols, np.float32)
+    k = 0
+    for r in range(1, rows - 1):
+        for c in range(1, cols - 1):
+            lam_max, lam_min, ex, ey = _axes(tensor[r, c, 0], tensor[r, c, 1], tensor[r, c, 2])
+            w = lam_max / (lam_max + floor2) * frac[r, c] * inside[r, c]
+            bu, bv = u[r, c], v[r, c]
+            if not (
+                weight[r, c] < below
+                and lam_min < anisotropy * lam_max
+                and w >= least
+                and np.isfinite(bu)
+                and np.isfinite(bv)
+            ):
+                continue
+            flat[k] = r * cols + c
+            ex_out[k] = ex
+            ey_out[k] = ey
+            normal[k] = ex * bu + ey * bv
+            wt[k] = w
+            k += 1
+    return flat[:k].copy(), ex_out[:k].copy(), ey_out[:k].copy(), normal[:k].copy(), wt[:k].copy()
+
+
+@numba.njit(cache=True, nogil=True)
 def aperture_speed(ru: F32, rv: F32, tensor: F32, floor: float, scale: F32) -> F32:
     """Per block, the residual (``ru, rv``) speed with its component along the block's weak
     texture direction (``tensor``'s principal axes, as ``principal_axes`` gives them) scaled
@@ -1613,6 +1666,8 @@ def warm_up() -> None:
     push_pull(np.zeros((5, 5, 3), np.float32), 0.05, 0.002)
     frac = np.zeros((2, 2), np.float32)
     frac.flags.writeable = False  # as blockflow's memo hands it over
+    limits = (0.1, 0.25, 1.0, 0.5)
+    edge_blocks(np.zeros((2, 2, 3), np.float32), plane, plane, plane, frac, plane, limits)
     means = np.zeros((5, 2, 2), np.float32)
     block_confidence(means, plane, np.zeros((4, 2, 2), np.float32), frac, 1.0, 0.5)
     fill_in(plane, plane, plane, plane, plane, plane, 2.0)

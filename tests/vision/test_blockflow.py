@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -118,6 +120,74 @@ def test_stripes_give_their_flow_across_themselves_as_edges() -> None:
     textured = block_flow(prev, cur, CFG)
     assert edge_normals(textured, CFG, below=0.1).flat.size == 0
     assert edge_normals(bf, CFG, below=0.0).flat.size == 0
+
+
+def _edge_normals_reference(bf: BlockFlow, below: float) -> tuple[NDArray[np.generic], ...]:
+    """``edge_normals`` as numpy's elementwise expressions over the whole grid."""
+    assert bf.tensor is not None
+    t = bf.tensor.astype(np.float32)
+    sxx, sxy, syy = t[..., 0], t[..., 1], t[..., 2]
+    half_tr = np.float32(0.5) * (sxx + syy)
+    d = sxx - syy
+    disc = np.sqrt(np.maximum(np.float32(0.25) * (d * d) + sxy * sxy, np.float32(0.0)))
+    lam_max, lam_min = half_tr + disc, np.maximum(half_tr - disc, np.float32(0.0))
+    ex, ey = sxy, lam_max - sxx
+    norm = np.hypot(ex, ey)
+    flat_axis = norm < np.float32(1e-9)
+    safe = np.where(flat_axis, np.float32(1.0), norm)
+    ex = np.where(flat_axis, np.float32(1.0), ex / safe)
+    ey = np.where(flat_axis, np.float32(0.0), ey / safe)
+    vec = bf.raw if bf.raw is not None else bf.vectors
+    u, v = vec[..., 0], vec[..., 1]
+    n, (h, w) = bf.block_px, bf.shape
+    rows, cols = u.shape
+    x0 = (np.arange(cols, dtype=np.float32) * n)[None, :]
+    y0 = (np.arange(rows, dtype=np.float32) * n)[:, None]
+    x1, y1 = np.minimum(x0 + n, np.float32(w)), np.minimum(y0 + n, np.float32(h))
+    frac = ((y1 - y0) * (x1 - x0) / float(n * n)).astype(np.float32)
+    wide = np.minimum(x1 - u, np.float32(w)) - np.maximum(x0 - u, np.float32(0.0))
+    tall = np.minimum(y1 - v, np.float32(h)) - np.maximum(y0 - v, np.float32(0.0))
+    f = np.maximum(wide, 0) * np.maximum(tall, 0) / ((x1 - x0) * (y1 - y0))
+    inside = np.clip(2 * f - 1, 0, 1).astype(np.float32)
+    weight = (lam_max / (lam_max + CFG.texture_floor**2)) * frac * inside
+    edge = (
+        (bf.weight < below)
+        & (lam_min < 0.25 * lam_max)
+        & (weight >= 0.5)
+        & np.isfinite(u)
+        & np.isfinite(v)
+    )
+    edge[0, :] = edge[-1, :] = False
+    edge[:, 0] = edge[:, -1] = False
+    e = edge.ravel()
+    normal = (ex * u + ey * v).ravel()[e]
+    return np.flatnonzero(edge), ex.ravel()[e], ey.ravel()[e], normal, weight.ravel()[e]
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_edge_normals_are_numpys_expressions_per_block(seed: int) -> None:
+    """The compiled selection of the edge blocks gives what numpy's elementwise expressions
+    give, to the bit: stripes at an angle with a textured patch, an odd size (partial blocks),
+    a vector field with a NaN, with and without the raw field."""
+    rng = np.random.default_rng(seed)
+    h, w = 93, 125
+    yy, xx = np.mgrid[: h + 2 * PAD, : w + 2 * PAD].astype(np.float32)
+    angle = rng.uniform(0.0, np.pi)
+    scene = 128.0 + 40.0 * np.sin((np.cos(angle) * xx + np.sin(angle) * yy) / 3.0)
+    scene[PAD : PAD + 40, PAD : PAD + 40] = _texture(40, 40, seed)[PAD : PAD + 40, PAD : PAD + 40]
+    prev, cur = _pair(scene.astype(np.float32), 1.2, -0.7, h, w)
+    bf = block_flow(prev, cur, CFG)
+    assert bf.raw is not None
+    raw = bf.raw.copy()
+    raw[3, 4, 0] = np.nan
+    for flow in (bf, replace(bf, raw=raw), replace(bf, raw=None)):
+        for below in (0.1, 0.5):
+            got = edge_normals(flow, CFG, below=below)
+            ref = _edge_normals_reference(flow, below)
+            assert got.flat.size > 0
+            for a, b in zip((got.flat, got.ex, got.ey, got.normal, got.weight), ref, strict=True):
+                assert a.dtype == b.dtype
+                assert np.array_equal(a, b)
 
 
 def test_an_edge_keeps_its_own_flow_beside_trusted_texture() -> None:

@@ -268,6 +268,7 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "spot_seeds",
         "associate",
         "aperture_speed",
+        "edge_blocks",
         "looming",
         "object_extent",
     )
