@@ -13,6 +13,7 @@ fitted over its recent hits, gives a time to contact where it is measurable.
 
 from __future__ import annotations
 
+import functools
 import math
 import statistics
 from dataclasses import dataclass
@@ -102,6 +103,9 @@ def _mat(h: F64) -> Mat:
     return tuple(float(v) for v in (h / h[2, 2]).ravel())  # type: ignore[return-value]
 
 
+_IDENTITY = _mat(np.eye(3))
+
+
 def _map(m: Mat, x: float, y: float) -> tuple[float, float]:
     """One point through a homogeneous 3x3 (plain floats: a handful of points per track)."""
     den = m[6] * x + m[7] * y + m[8]
@@ -158,8 +162,20 @@ def _public(t: _TrackState, fps: float) -> Track:
 
 
 def _forward(ego: F64 | None) -> Mat:
-    """previous -> current frame points (the inverse of the ego-motion's matrix)."""
-    return _mat(inverse(ego)) if ego is not None else _mat(np.eye(3))
+    """previous -> current frame points (the inverse of the ego-motion's matrix), remembered
+    for the last few matrices: a frame's is wanted for the tracks' predictions, twice, and for
+    the association, and each conversion costs more in numpy's calls than in arithmetic."""
+    if ego is None:
+        return _IDENTITY
+    m = np.ascontiguousarray(ego, np.float64)
+    if m.shape != (3, 3):
+        return _mat(inverse(m))  # inverse says what is wrong with it
+    return _forward_of(m.tobytes())
+
+
+@functools.lru_cache(maxsize=8)
+def _forward_of(key: bytes) -> Mat:
+    return _mat(inverse(np.frombuffer(key, np.float64).reshape(3, 3)))
 
 
 def predicted_centers(state: TrackerState, ego: F64 | None = None) -> list[tuple[float, float]]:
