@@ -447,7 +447,8 @@ def diamond_blocks(
     for r in range(rows):
         for c in range(cols):
             x0, y0, nx, ny = _extent(r, c, n, h, w)
-            # Variable sizes (the intermediate levels' quarter of the blocks, or fewer).
+            # Variable sizes: the intermediate levels (a quarter of the blocks, or fewer), and the
+            # finest level's under a sub-pixel method other than "gradient" (not the default).
             bu, bv, sad, around, settled = _diamond_block(
                 cur, prev, vec, alternatives, (steps, limit), (r, c, x0, y0), nx, ny
             )
@@ -1876,7 +1877,8 @@ def _cell_means(cells: NDArray[np.uint8], win: int) -> F32:
 def _smallest_first(keys: NDArray[np.floating], most: int) -> NDArray[np.intp]:
     """The indices of the ``most`` smallest ``keys`` (NaN-free), smallest first, ties in index
     order: what a stable argsort's first ``most`` are (one pass, each key inserted into the
-    kept few: cheap for a few dozen, and far cheaper to compile than a sort)."""
+    kept few: cheap for a few dozen, and far cheaper to compile than a sort; O(n * most), as
+    when ``associate`` orders all its gated pairs, a handful a frame)."""
     n = keys.size
     most = max(min(most, n), 0)
     kept = np.empty(most, np.intp)
