@@ -139,10 +139,10 @@ def _edge_rows(
 @functools.lru_cache(maxsize=8)
 def _grid(xs: bytes, ys: bytes) -> tuple[F64, F64, float, float]:
     """The block centres row by row (x, y: float64) of the grid of columns at ``xs`` and rows
-    at ``ys`` (float32 bytes), and their mean (a memo: the grid repeats; read-only)."""
-    x, y = np.frombuffer(xs, np.float32), np.frombuffer(ys, np.float32)
-    gx = np.tile(x.astype(np.float64), len(y))
-    gy = np.repeat(y.astype(np.float64), len(x))
+    at ``ys`` (float64 bytes), and their mean (a memo: the grid repeats; read-only)."""
+    x, y = np.frombuffer(xs, np.float64), np.frombuffer(ys, np.float64)
+    gx = np.tile(x, len(y))
+    gy = np.repeat(y, len(x))
     gx.flags.writeable = gy.flags.writeable = False
     return gx, gy, float(gx.mean()), float(gy.mean())
 
@@ -301,7 +301,9 @@ def fit_egomotion(  # noqa: PLR0917 - a flow field's arrays and grid, in FlowFie
     few trusted blocks but the helicopter's and a few at the wall's corners; the wall's
     stripes say how the camera moves across them.
     """
-    gx, gy, cx, cy = _grid(xs.tobytes(), ys.tobytes())
+    gx, gy, cx, cy = _grid(
+        np.asarray(xs, np.float64).tobytes(), np.asarray(ys, np.float64).tobytes()
+    )
     c = np.ascontiguousarray
     n_blocks = max(u.size, 1)
     # The trusted blocks (weight, finite flow), thinned evenly to _MAX_FIT_BLOCKS.

@@ -176,9 +176,12 @@ def _extent(
     of the window where the frame goes on; None when nothing reliable comes out (one compiled
     pass: ``kernels.object_extent``)."""
     rows, cols = win.core
+    # The core as numpy would slice it (the kernel reads it unchecked): within the window.
+    r0, r1, _ = rows.indices(diff.shape[0])
+    c0, c1, _ = cols.indices(diff.shape[1])
     status, box, cx, cy, size = kernels.object_extent(
         np.ascontiguousarray(diff, np.float32),
-        np.array([rows.start, rows.stop, cols.start, cols.stop], np.int64),
+        np.array([r0, max(r1, r0), c0, max(c1, c0)], np.int64),
         max(cfg.extent_k_spread * spread, cfg.extent_min_contrast),
         spread,
         np.array(win.open_sides, np.bool_),

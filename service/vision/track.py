@@ -129,11 +129,11 @@ def associate(predicted: F64, found: F64, gate: F64) -> dict[int, int]:
     (n, 2), each inside its own ``gate`` (n,): {predicted index: found index}; ties go to the
     lower predicted index, then the lower found one (``kernels.associate``)."""
     c = np.ascontiguousarray
-    pairs = kernels.associate(
-        c(predicted, np.float64).reshape(-1, 2),
-        c(found, np.float64).reshape(-1, 2),
-        c(gate, np.float64).reshape(-1),
-    )
+    points = c(predicted, np.float64).reshape(-1, 2)
+    gates = c(gate, np.float64).reshape(-1)
+    if gates.size != points.shape[0]:  # the kernel reads one per prediction, unchecked
+        raise ValueError(f"associate: {points.shape[0]} predictions but {gates.size} gates")
+    pairs = kernels.associate(points, c(found, np.float64).reshape(-1, 2), gates)
     return {int(p): int(f) for p, f in pairs.tolist()}
 
 

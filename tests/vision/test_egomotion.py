@@ -144,6 +144,22 @@ def test_the_fit_is_deterministic() -> None:
     assert np.array_equal(_fit(u, v, weight).matrix, _fit(u, v, weight).matrix)
 
 
+def test_block_centres_of_any_float_dtype_give_the_same_fit() -> None:
+    """The block centres as float64 (or float16) give the fit they give as float32: the
+    remembered grid keys on their values, not on their bytes as one dtype."""
+    u, v = _field(_zoom(1.02, 150.0, 100.0), noise_px=0.3, seed=5)
+    weight = np.full(u.shape, 0.8, np.float32)
+    xs, ys = _grid()
+    norm = 0.5 * float(np.hypot(W, H))
+    cfg = EgoMotionConfig()
+    f32 = fit_egomotion(u, v, weight, xs, ys, cfg, norm_px=norm)
+    assert f32.valid
+    for dtype in (np.float64, np.float16):  # the centres are multiples of 0.5: exact in both
+        other = fit_egomotion(u, v, weight, xs.astype(dtype), ys.astype(dtype), cfg, norm_px=norm)
+        assert other.valid
+        assert np.array_equal(other.matrix, f32.matrix)
+
+
 FOCAL = 450.0
 CAMERA: Pinhole = (FOCAL, FOCAL, W / 2, H / 2)
 

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from service.config import DetectConfig
 from service.messages import Detection
+from service.vision import extent
 from service.vision.detect import Change
 from service.vision.extent import block_size_px, refine_extent
 
@@ -217,3 +218,20 @@ def test_any_detection_gets_a_box_inside_the_frame(
     assert bx - 0.5 <= out.center_px[0] <= bx + bw - 0.5 + 1e-6
     assert by - 0.5 <= out.center_px[1] <= by + bh - 0.5 + 1e-6
     assert out.size_px > 0
+
+
+def test_a_core_past_the_window_is_taken_as_numpy_slices_it() -> None:
+    """The compiled extent reads its core unchecked: a core that runs past the window (or is
+    given from its end) measures what the same core, sliced as numpy slices it, measures."""
+    diff = np.zeros((40, 40), np.float32)
+    diff[18:23, 17:24] = 30.0  # an object in the middle
+    ring = np.zeros((40, 40), bool)
+    ring[:2, :] = ring[-2:, :] = ring[:, :2] = ring[:, -2:] = True
+    sides = (True, True, True, True)
+    inside = extent._Window(0, 0, diff, ring, (slice(12, 28), slice(12, 28)), sides)
+    past = extent._Window(0, 0, diff, ring, (slice(12, 90), slice(-28, 28)), sides)
+    clipped = extent._Window(0, 0, diff, ring, (slice(12, 40), slice(12, 28)), sides)
+    cfg = DetectConfig()
+    measured = extent._extent(diff, inside, 1.0, cfg)
+    assert isinstance(measured, tuple)
+    assert extent._extent(diff, past, 1.0, cfg) == extent._extent(diff, clipped, 1.0, cfg)

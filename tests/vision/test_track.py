@@ -11,7 +11,7 @@ import pytest
 
 from service.config import TrackConfig
 from service.messages import Detection, Track
-from service.vision.track import TrackerState, update
+from service.vision.track import TrackerState, associate, update
 
 CFG = TrackConfig(confirm_hits=3, confirm_window=5, max_misses=3)
 
@@ -183,3 +183,14 @@ def test_sporadic_spans_leave_the_growth_to_the_sizes() -> None:
         frames.append((replace(det, span_px=50.0 if k % 5 == 0 else 0.0),))
     track = _run(frames, cfg)[-1][0]
     assert track.growth_per_frame == pytest.approx(math.log(1.02), rel=0.05)
+
+
+def test_association_wants_one_gate_per_prediction() -> None:
+    """The compiled association reads one gate per prediction: fewer or more is refused, with
+    the counts, before it runs."""
+    predicted = np.array([[10.0, 10.0], [50.0, 50.0]])
+    found = np.array([[11.0, 10.0]])
+    assert associate(predicted, found, np.array([5.0, 5.0])) == {0: 0}
+    for gates in (np.array([5.0]), np.array([5.0, 5.0, 5.0])):
+        with pytest.raises(ValueError, match=r"2 predictions but \d gates"):
+            associate(predicted, found, gates)
