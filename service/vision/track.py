@@ -164,7 +164,8 @@ def _public(t: _TrackState, fps: float) -> Track:
 def _forward(ego: F64 | None) -> Mat:
     """previous -> current frame points (the inverse of the ego-motion's matrix), remembered
     for the last few matrices: a frame's is wanted for the tracks' predictions, twice, and for
-    the association, and each conversion costs more in numpy's calls than in arithmetic."""
+    carrying the tracks and their anchors into the frame, and each conversion costs more in
+    numpy's calls than in arithmetic."""
     if ego is None:
         return _IDENTITY
     m = np.ascontiguousarray(ego, np.float64)
