@@ -87,11 +87,9 @@ class Candidate:
     ratio: float  # its response over the mean response around it
 
 
-def _top_hats(
-    gray: NDArray[np.uint8], side: int, *, vertical: bool = False
-) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-    """The dark and the bright top-hat by a line ``side`` long (horizontal, or vertical)."""
-    line = cv2.getStructuringElement(cv2.MORPH_RECT, (1, side) if vertical else (side, 1))
+def _top_hats(gray: NDArray[np.uint8], side: int) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    """The dark and the bright top-hat by a horizontal line ``side`` long."""
+    line = cv2.getStructuringElement(cv2.MORPH_RECT, (side, 1))
     dark = cv2.morphologyEx(gray, cv2.MORPH_BLACKHAT, line)
     bright = cv2.morphologyEx(gray, cv2.MORPH_TOPHAT, line)
     return np.asarray(dark, np.uint8), np.asarray(bright, np.uint8)
@@ -120,7 +118,7 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
         return ()
     cell = _CELL_PX
     win = max((cfg.ratio_window_px >> level) // cell, 1) | 1  # in cells
-    resp = _Responses(_top_hats(work, side), _top_hats(work, side, vertical=True), side)
+    resp = _Responses(_top_hats(work, side), work, side)
     gw, gh = -(-w // cell), -(-h // cell)
     # The mean response around each pixel, on a grid of cells (a ratio test needs no more);
     # the local maxima (of their 3 x 3 neighbourhood) that reach their cell's bar, away from
@@ -136,7 +134,7 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
     if not len(chosen):
         return ()
     index, boxes, measures = kernels.grow_seeds(
-        resp.line, resp.upright, chosen, floors, cfg.max_candidates, _grow_params(resp, cfg)
+        resp.line, resp.image, side, chosen, floors, cfg.max_candidates, _grow_params(resp, cfg)
     )
     found = [
         Candidate(
@@ -191,11 +189,12 @@ def _to_input(c: Candidate, level: int) -> Candidate:
 
 @dataclass(frozen=True, slots=True)
 class _Responses:
-    """The working image's top-hats (dark, bright) by the horizontal and the vertical line
-    ``side`` long."""
+    """The working image's top-hats (dark, bright) by the horizontal line ``side`` long, and
+    the image (its top-hats by the vertical line are taken only where a spot needs them:
+    ``kernels.upright_top_hat``)."""
 
     line: tuple[NDArray[np.uint8], NDArray[np.uint8]]
-    upright: tuple[NDArray[np.uint8], NDArray[np.uint8]]
+    image: NDArray[np.uint8]
     side: int
 
 

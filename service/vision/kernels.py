@@ -1676,7 +1676,8 @@ def warm_up() -> None:
     offsets = np.zeros(2, np.int64)
     ring_ratio(field, field > 0, offsets, offsets, 0, 1.0)
     spots = np.zeros((9, 9), np.uint8)
-    grow_spot(spots, spots, spots, 4, 4, 1.0, 3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
+    grow_spot(spots, spots, 1, 5, spots, 4, 4, 1.0, 3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
+    upright_top_hat(spots, 4, 4, 5, False)
     cells = np.zeros(9, np.intp)
     cells.flags.writeable = False  # as appearance's memo hands them over
     seed_points(spots, spots, cells, cells, 1)
@@ -1684,7 +1685,7 @@ def warm_up() -> None:
     spot_seeds(spots, spots, tiles, tiles, 3, 3.0, 12.0, cells, cells, 1, 8, 4)
     seeds = np.array([[0, 4, 4]], np.int64)
     spot_params = (3, 3.0, 0.3, 1.0, 0.3, 1, 0.75, 1, 0.3)
-    grow_seeds((spots, spots), (spots, spots), seeds, np.ones(1), 1, spot_params)
+    grow_seeds((spots, spots), spots, 5, seeds, np.ones(1), 1, spot_params)
     rescan_blocks(
         image, image, plane, plane, np.zeros((2, 2, 2), np.float32), np.arange(4, dtype=np.intp),
         n, 1, 16.0, 0, 0.5, 1, 0.5,
@@ -2001,9 +2002,30 @@ def _dilated(own: NDArray[np.bool_], radius: int) -> NDArray[np.bool_]:
 
 
 @numba.njit(cache=True, nogil=True)
+def upright_top_hat(image: NDArray[np.uint8], x: int, y: int, side: int, bright: bool) -> int:
+    """The top-hat of ``image`` by a vertical line ``side`` (odd) long at (x, y): the dark one
+    (closing - image) or the ``bright`` one (image - opening), the pixels beyond the image
+    ignored, as ``cv2.morphologyEx``'s MORPH_BLACKHAT and MORPH_TOPHAT give it there."""
+    h = image.shape[0]
+    half = side // 2
+    # Closing: the least, along the line, of the greatest along the line; opening the reverse.
+    outer = 0 if bright else 255
+    for yy in range(max(y - half, 0), min(y + half + 1, h)):
+        inner = 255 if bright else 0
+        for y2 in range(max(yy - half, 0), min(yy + half + 1, h)):
+            p = int(image[y2, x])
+            inner = min(inner, p) if bright else max(inner, p)
+        outer = max(outer, inner) if bright else min(outer, inner)
+    centre = int(image[y, x])
+    return centre - outer if bright else outer - centre
+
+
+@numba.njit(cache=True, nogil=True)
 def grow_spot(
     response: NDArray[np.uint8],
-    upright: NDArray[np.uint8],
+    image: NDArray[np.uint8],
+    which: int,
+    side: int,
     other: NDArray[np.uint8],
     x: int,
     y: int,
@@ -2022,7 +2044,9 @@ def grow_spot(
     of pixels >= ``floor`` inside the window ``reach`` pixels around the seed, and whether it
     is one (see ``appearance._grow`` for the tests, in the same order): not touching the
     window's edge, no streak (``max_aspect``), standing out along the vertical line too
-    (``upright``: at least ``min_upright`` of its contrast and ``min_contrast``), a plain ring
+    (the ``which`` top-hat, 0 dark or 1 bright, of ``image`` by a vertical line ``side`` long,
+    at one of its pixels at least: ``min_upright`` of its contrast and ``min_contrast``; see
+    ``upright_top_hat``), a plain ring
     (the ``ring_quantile`` of ``response`` + ``other`` on the ring from 2 to ``ring_px`` + 1
     pixels out at most ``max_ring`` of its contrast).
 
@@ -2074,16 +2098,22 @@ def grow_spot(
     if bw > max_aspect * bh + 1 or bh > max_aspect * bw + 1:
         return nothing
     values = np.empty(count, np.float64)
-    stands = 0.0
     k = 0
     for i in range(wh):
         for j in range(ww):
             if own[i, j]:
                 values[k] = response[wy0 + i, wx0 + j]
-                stands = max(stands, float(upright[wy0 + i, wx0 + j]))
                 k += 1
     contrast = max(_quantile_below(values, 0.9), 1e-6)
-    if stands < max(min_upright * contrast, min_contrast):
+    # Only whether one pixel reaches the bar matters: the first that does ends the search
+    # (the vertical top-hat at a pixel costs a line squared; a whole frame's, four passes).
+    bar = max(min_upright * contrast, min_contrast)
+    stands = False
+    for i in range(wh):
+        for j in range(ww):
+            if own[i, j] and not stands:
+                stands = upright_top_hat(image, wx0 + j, wy0 + i, side, which == 1) >= bar
+    if not stands:
         return nothing
     near = _dilated(own, 1)
     wide = _dilated(own, ring_px + 1)
@@ -2135,7 +2165,8 @@ def grow_spot(
 @numba.njit(cache=True, nogil=True)
 def grow_seeds(
     lines: tuple[NDArray[np.uint8], NDArray[np.uint8]],
-    uprights: tuple[NDArray[np.uint8], NDArray[np.uint8]],
+    image: NDArray[np.uint8],
+    side: int,
     seeds: NDArray[np.int64],
     floors: NDArray[np.float64],
     most: int,
@@ -2143,8 +2174,9 @@ def grow_seeds(
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
     """``grow_spot`` for each seed (k, 3: which top-hat, 0 dark or 1 bright, x, y) in order,
     at its floor, skipping the seeds inside a spot already found, until ``most`` spots are
-    found. ``lines`` and ``uprights`` are the dark and bright top-hats by the horizontal and
-    the vertical line; ``params`` the rest of ``grow_spot``'s arguments (reach, max_aspect,
+    found. ``lines`` are the dark and bright top-hats of ``image`` by the horizontal line
+    ``side`` long (the vertical one's are taken where a spot needs them); ``params`` the rest
+    of ``grow_spot``'s arguments (reach, max_aspect,
     min_upright, min_contrast, max_ring, ring_px, ring_quantile, pad_px, size_fraction).
 
     Returns, per spot found, its seed's index, its box (x, y, w, h) and its (centre x,
@@ -2168,7 +2200,7 @@ def grow_seeds(
             continue
         other = lines[1] if which == 0 else lines[0]
         spot, bx, by, bw, bh, cx, cy, area, span, contrast = grow_spot(
-            lines[which], uprights[which], other, x, y, floors[k], reach, max_aspect,
+            lines[which], image, which, side, other, x, y, floors[k], reach, max_aspect,
             min_upright, min_contrast, max_ring, ring_px, quantile, pad, part,
         )  # fmt: skip
         if not spot:

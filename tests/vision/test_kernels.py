@@ -241,6 +241,7 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
         "refine_blocks",
         "grow_spot",
         "grow_seeds",
+        "upright_top_hat",
         "seed_points",
         "fit_model",
         "model_residuals",
@@ -306,11 +307,12 @@ def test_warm_up_compiles_what_the_pipeline_calls() -> None:
 
 def _grow(response: NDArray[np.uint8], x: int, y: int) -> tuple[object, ...]:
     """grow_spot with the appearance cue's constants, a plain other top-hat and the same
-    image standing in for the vertical line's response."""
+    image standing in for the image whose bright top-hat by the vertical line is taken (a
+    spot on black: its own response)."""
     other = np.zeros_like(response)
     return tuple(
         kernels.grow_spot(
-            response, response, other, x, y, 6.0, 7, 3.0, 0.3, 6.0, 0.3, 3, 0.75, 2, 0.3
+            response, response, 1, 13, other, x, y, 6.0, 7, 3.0, 0.3, 6.0, 0.3, 3, 0.75, 2, 0.3
         )
     )
 
@@ -537,13 +539,38 @@ def test_grow_seeds_skips_seeds_inside_a_spot_found_and_stops_at_most() -> None:
     )  # two in the first spot, one on plain background, one in each other spot
     floors = np.full(len(seeds), 6.0)
     index, boxes, measures = kernels.grow_seeds(
-        (other, response), (other, response), seeds, floors, 2, params
+        (other, response), response, 13, seeds, floors, 2, params
     )
     assert index.tolist() == [0, 3]  # the second seed is inside the first spot; the third no spot
     assert boxes.tolist() == [[10, 28, 4, 4], [40, 28, 4, 4]]
-    alone = kernels.grow_spot(response, response, other, 41, 29, 6.0, *params)
+    alone = kernels.grow_spot(response, response, 1, 13, other, 41, 29, 6.0, *params)
     assert alone[0]
     assert tuple(measures[1]) == pytest.approx(alone[5:])
+
+
+@pytest.mark.parametrize("side", [3, 7, 13, 25])
+def test_upright_top_hat_is_opencvs_at_every_pixel(side: int) -> None:
+    """The top-hats by a vertical line, pixel by pixel, are what cv2.morphologyEx's BLACKHAT
+    and TOPHAT give over the whole image: inside it, within half a line of its top and
+    bottom (the pixels beyond ignored) and on an image shorter than the line."""
+    rng = np.random.default_rng(side)
+    line = cv2.getStructuringElement(cv2.MORPH_RECT, (1, side))
+    for shape in ((40, 23), (side - 1, 9)):
+        image = np.asarray(
+            cv2.GaussianBlur((rng.random(shape) * 255).astype(np.uint8), (3, 3), 0.8), np.uint8
+        )
+        dark = cv2.morphologyEx(image, cv2.MORPH_BLACKHAT, line)
+        bright = cv2.morphologyEx(image, cv2.MORPH_TOPHAT, line)
+        assert dark.any()
+        assert bright.any()
+        got_dark = np.zeros_like(dark)
+        got_bright = np.zeros_like(bright)
+        for y in range(shape[0]):
+            for x in range(shape[1]):
+                got_dark[y, x] = kernels.upright_top_hat(image, x, y, side, False)
+                got_bright[y, x] = kernels.upright_top_hat(image, x, y, side, True)
+        np.testing.assert_array_equal(got_dark, dark)
+        np.testing.assert_array_equal(got_bright, bright)
 
 
 @pytest.mark.parametrize("shape", [(240, 320), (180, 320), (61, 83)])
