@@ -23,12 +23,18 @@ K (eq. 4's threshold) and annotated frames as in the paper's Fig. 3 (a red box a
 centre per reported object, the truth in thin yellow): every 30th frame, and frames with a
 false alarm or a missed object, so that false alarms can be looked at before anything is tuned
 away.
+
+The pipeline's time is that of its steps alone, back to back over frames rendered (or decoded)
+``AHEAD_FRAMES`` at a time before them: as the service's frame path runs, with the camera on a
+thread of its own, not after each frame's rendering has pushed the pipeline's own state out of
+the caches.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import os
 import sys
@@ -37,7 +43,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -54,6 +60,7 @@ MATCH_MARGIN_PX = 8
 MIN_SIZE_PX = 4.0
 FROM_VISIBLE_FRAME = 5  # count an object from its 5th visible frame
 MIN_RELATIVE_PX_PER_FRAME = 1.0
+AHEAD_FRAMES = 30  # frames rendered or decoded before the pipeline's timed steps run over them
 DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 REAL_DIR = DATA_DIR / "svanstrom_visible"
 K_SWEEP = (2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
@@ -62,6 +69,7 @@ MAX_SAMPLE_FILES = 40  # of each kind in all
 MISS_KINDS = ("unconfirmed", "undetected", "no_ego")  # why a counted truth was not reported
 
 Box = tuple[float, float, float, float]
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True, slots=True)
@@ -400,7 +408,8 @@ def run_sequence(
     keep_samples: int = 0,
     variants: Sequence[VisionConfig] = (),
 ) -> SequenceResult:
-    """Run flow and perception over a sequence and score every frame.
+    """Run flow and perception over a sequence and score every frame (the frames rendered
+    ``AHEAD_FRAMES`` at a time, outside the timed steps: ``rendered_ahead``).
 
     Each of the ``variants`` (the K sweep) perceives the same flow fields in step with the
     configuration's own perceiver, untimed: no frame's fields outlive it, so the timed steps
@@ -420,7 +429,7 @@ def run_sequence(
     last_kind: str | None = None
     flow_s = perceive_s = 0.0
     frames = 0
-    for i, frame in enumerate(seq.frames):
+    for i, frame in enumerate(rendered_ahead(seq.frames, AHEAD_FRAMES)):
         t0 = time.perf_counter()
         fl = flow_est.step(frame.image, i, i / seq.fps)
         t1 = time.perf_counter()
@@ -444,6 +453,16 @@ def run_sequence(
             samples.append(Sample(kind, i, frame.image, result.tracks, frame.truths))
         last_kind = kind
     return SequenceResult(seq.name, seq.group, frames, tally, tallies, flow_s, perceive_s, samples)
+
+
+def rendered_ahead(frames: Iterable[_T], n: int) -> Iterator[_T]:
+    """``frames`` in order, taken from their source ``n`` at a time: the rendering (or the
+    decoding) of each batch runs before the timed steps over it, not between them."""
+    if n < 1:
+        raise ValueError(f"rendered_ahead: n must be at least 1, got {n}")
+    source = iter(frames)
+    while batch := list(itertools.islice(source, n)):
+        yield from batch
 
 
 def with_k(vision: VisionConfig, k: float) -> VisionConfig:

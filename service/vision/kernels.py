@@ -2107,12 +2107,12 @@ def grow_spot(
     contrast = max(_quantile_below(values, 0.9), 1e-6)
     # Only whether one pixel reaches the bar matters: the first that does ends the search
     # (the vertical top-hat at a pixel costs a line squared; a whole frame's, four passes).
-    bar = max(min_upright * contrast, min_contrast)
+    upright_bar = max(min_upright * contrast, min_contrast)
     stands = False
     for i in range(wh):
         for j in range(ww):
             if own[i, j] and not stands:
-                stands = upright_top_hat(image, wx0 + j, wy0 + i, side, which == 1) >= bar
+                stands = upright_top_hat(image, wx0 + j, wy0 + i, side, which == 1) >= upright_bar
     if not stands:
         return nothing
     near = _dilated(own, 1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -155,6 +156,29 @@ def test_plots_are_written(tiny: dict[str, object], tmp_path: Path) -> None:
     assert "roc_synthetic.png" in names
     assert any(n.startswith("synthetic_") for n in names)
     assert all(p.stat().st_size > 0 for p in written)
+
+
+def test_frames_are_rendered_ahead_in_batches_in_their_order() -> None:
+    """The timed steps run over frames already rendered: taking the first frame renders a
+    whole batch, the next batch only when the first is used up; every frame comes once, in
+    order, the last batch short."""
+    pulled: list[int] = []
+
+    def source() -> Iterator[int]:
+        for i in range(7):
+            pulled.append(i)
+            yield i
+
+    ahead = ev.rendered_ahead(source(), 3)
+    assert next(ahead) == 0
+    assert pulled == [0, 1, 2]
+    assert [next(ahead), next(ahead)] == [1, 2]
+    assert pulled == [0, 1, 2]
+    assert next(ahead) == 3
+    assert pulled == [0, 1, 2, 3, 4, 5]
+    assert list(ahead) == [4, 5, 6]
+    with pytest.raises(ValueError, match="n must be at least 1"):
+        next(ev.rendered_ahead(source(), 0))
 
 
 def test_the_cli_prints_json(capsys: pytest.CaptureFixture[str]) -> None:
