@@ -40,10 +40,10 @@ def _fetch(tile: F32, prev: F32, x: float, y: float, th: int, tw: int) -> None:
     """``prev`` sampled on the unit grid whose first pixel is at (x, y) into the first th x tw
     of ``tile``: bilinear, its edge replicated beyond its border (as OpenCV 5's cv2.remap with
     INTER_LINEAR and BORDER_REPLICATE and float maps). One sub-pixel offset serves the whole
-    tile. A whole block's tile with its one-pixel rim (``FULL`` + 2 a side) runs code compiled
-    with that size (unrolled and vectorised)."""
-    if th == FULL + 2 and tw == FULL + 2:
-        _fetch_body(tile, prev, x, y, FULL + 2, FULL + 2)
+    tile. A whole block's tile (``FULL`` a side) runs code compiled with that size (unrolled
+    and vectorised)."""
+    if th == FULL and tw == FULL:
+        _fetch_body(tile, prev, x, y, FULL, FULL)
     else:
         _fetch_body(tile, prev, x, y, th, tw)
 
@@ -179,7 +179,7 @@ def refine_blocks(
     centre_out = np.empty((rows, cols), np.float32)
     side = np.empty((4, rows, cols), np.float32)
     means = np.empty((5, rows, cols), np.float32)
-    tile = np.empty((n + 2, n + 2), np.float32)
+    tile = np.empty((n, n), np.float32)
     grad = np.empty((2, n, n), np.float32)
     warped = np.empty(cur.shape, np.float32)
     lk = (steps, ridge, first_clip, later_clip)
@@ -236,7 +236,6 @@ def _refine_block(
     goes into ``warped`` (n x n). Inlined, with the sizes constant where they are."""
     r, c, x0, y0 = at
     steps, ridge, first_clip, later_clip = lk
-    t = n + 2
     count = ny * nx
     zero = np.float32(0.0)
     sxx = np.float64(means[0, r, c])
@@ -258,13 +257,13 @@ def _refine_block(
     det = max(a11 * a22 - sxy * sxy, 1e-12)
     worse = False
     for step in range(steps):
-        _fetch(tile, prev, x0 - 1 - su, y0 - 1 - sv, t, t)
+        _fetch(tile, prev, x0 - su, y0 - sv, n, n)
         worse = False
         if step > 0:
             total = zero
             for i in range(ny):
                 for j in range(nx):
-                    total += abs(cur[y0 + i, x0 + j] - tile[i + 1, j + 1])
+                    total += abs(cur[y0 + i, x0 + j] - tile[i, j])
             fetched = float(total) / count
             worse = fetched > sad
             if worse:  # back to the start, the step not taken
@@ -276,7 +275,7 @@ def _refine_block(
         bx = by = zero
         for i in range(ny):
             for j in range(nx):
-                q = tile[i + 1, j + 1]
+                q = tile[i, j]
                 bx += grad[0, i, j] * q
                 by += grad[1, i, j] * q
         ex = gxc - np.float64(bx) / count  # mean of gx * (cur - fetched)
@@ -287,10 +286,10 @@ def _refine_block(
         su += min(max(du, -clip), clip)
         sv += min(max(dv, -clip), clip)
     if steps == 0 or worse:
-        _fetch(tile, prev, x0 - 1 - su, y0 - 1 - sv, t, t)
+        _fetch(tile, prev, x0 - su, y0 - sv, n, n)
     for i in range(n):
         for j in range(n):
-            warped[y0 + i, x0 + j] = tile[i + 1, j + 1]
+            warped[y0 + i, x0 + j] = tile[i, j]
     return su, sv, centre
 
 
