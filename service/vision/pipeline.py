@@ -367,11 +367,10 @@ class Perceiver:
             change = flow.change_blocks
         else:
             ego = self._ego.fit(flow)
+        predicted = predicted_centers(self._trk, ego.matrix)
         focus = [
             Focus(x, y, 0.5 * t.size_px + flow.block_px)
-            for t, (x, y) in zip(
-                self._trk.tracks, predicted_centers(self._trk, ego.matrix), strict=True
-            )
+            for t, (x, y) in zip(self._trk.tracks, predicted, strict=True)
             if t.confirmed
         ]
         tensor = flow.tensor if isinstance(flow, CompensatedFlow) else None
@@ -401,7 +400,7 @@ class Perceiver:
             objects += tuple(d for d in spots if not _covered(d, objects))
         dets = Detections(flow.frame_id, flow.t_capture, True, objects, threshold, ego, (h, w))
         self._trk, tracks = update(
-            self._trk, objects, self._cfg.track, fps=self._fps, ego=ego.matrix
+            self._trk, objects, self._cfg.track, fps=self._fps, ego=ego.matrix, predicted=predicted
         )
         return Perception(
             dets,

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import math
 import statistics
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -204,11 +205,14 @@ def update(
     *,
     fps: float = 30.0,
     ego: F64 | None = None,
+    predicted: Sequence[tuple[float, float]] | None = None,
 ) -> tuple[TrackerState, tuple[Track, ...]]:
     """Associate this frame's detections with the tracks; returns the new state and tracks.
 
     ``ego`` maps current-frame points to where they were in the previous frame (the
-    ego-motion's matrix; None: a still camera).
+    ego-motion's matrix; None: a still camera). ``predicted``: ``predicted_centers(state,
+    ego)``, where the caller has it already (the perceiver focuses detection on them); one
+    per track, or ValueError.
     """
     h = ego if ego is not None else np.eye(3)
     back, fwd = _mat(h), _forward(h)
@@ -221,7 +225,12 @@ def update(
         ox, oy = _map(back, cx, cy)
         own.append((cx - ox + rx, cy - oy + ry))
     matched: dict[int, int] = {}
-    pred = predicted_centers(state, h)
+    if predicted is None:
+        pred = predicted_centers(state, h)
+    elif len(predicted) != n_t:
+        raise ValueError(f"update: {len(predicted)} predicted centres for {n_t} tracks")
+    else:
+        pred = list(predicted)
     if n_t and n_d:
         gate = cfg.gate_px + 0.5 * np.array([t.size_px for t in state.tracks])
         matched = associate(

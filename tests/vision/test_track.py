@@ -11,7 +11,7 @@ import pytest
 
 from service.config import TrackConfig
 from service.messages import Detection, Track
-from service.vision.track import TrackerState, associate, update
+from service.vision.track import TrackerState, associate, predicted_centers, update
 
 CFG = TrackConfig(confirm_hits=3, confirm_window=5, max_misses=3)
 
@@ -194,3 +194,23 @@ def test_association_wants_one_gate_per_prediction() -> None:
     for gates in (np.array([5.0]), np.array([5.0, 5.0, 5.0])):
         with pytest.raises(ValueError, match=r"2 predictions but \d gates"):
             associate(predicted, found, gates)
+
+
+def test_predictions_handed_in_are_the_ones_it_would_make() -> None:
+    """The perceiver hands in the predictions it focused detection on: the same tracks come
+    out as when update predicts them itself, under a pan; a prediction per track or a clear
+    error; and predictions elsewhere are used (the object beyond its gate is not joined)."""
+    pan = np.array([[1.0, 0.0, 20.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    frames = [(_det(500.0 - 18.0 * k, 200.0, vx=2.0),) for k in range(6)]
+    own, handed = TrackerState(), TrackerState()
+    for dets in frames:
+        own, expected = update(own, dets, CFG, ego=pan)
+        handed, got = update(handed, dets, CFG, ego=pan, predicted=predicted_centers(handed, pan))
+        assert got == expected
+    assert got[0].confirmed
+    with pytest.raises(ValueError, match="0 predicted centres for 1 tracks"):
+        update(handed, frames[0], CFG, ego=pan, predicted=[])
+    _, far = update(handed, frames[-1], CFG, ego=pan, predicted=[(0.0, 0.0)])
+    old = {t.track_id: t for t in far}[got[0].track_id]
+    assert old.misses == 1  # not joined: the detection lies beyond the gate of (0, 0)
+    assert len(far) == 2  # it starts a track of its own
