@@ -24,10 +24,12 @@ centre per reported object, the truth in thin yellow): every 30th frame, and fra
 false alarm or a missed object, so that false alarms can be looked at before anything is tuned
 away.
 
-The pipeline's time is that of its steps alone, back to back over frames rendered (or decoded)
-``AHEAD_FRAMES`` at a time before them: as the service's frame path runs, with the camera on a
-thread of its own, not after each frame's rendering has pushed the pipeline's own state out of
-the caches.
+The pipeline's time is that of its steps alone over frames rendered (or decoded)
+``AHEAD_FRAMES`` at a time before them, not each step after its own frame's rendering, which
+pushed the pipeline's own state out of the caches: the pipeline's cost on a stream of frames
+(with ``--plot`` the K sweep's perceivers still run between the timed steps). The service,
+which waits for each camera frame, pays more a frame after the core's idle time
+(``tools.bench_wake``); its own cost is ``tools.bench_service``'s to measure.
 """
 
 from __future__ import annotations

@@ -113,7 +113,7 @@ def find_candidates(gray: NDArray[np.uint8], cfg: AppearanceConfig) -> tuple[Can
         work = np.asarray(cv2.GaussianBlur(work, (3, 3), 0.8), np.uint8)
     side = _line_px(cfg)
     h, w = work.shape
-    edge = side // 2  # the top-hat sees a mirrored background within half a line of the edge
+    edge = side // 2  # within half a line of the edge the line reaches past it: no background
     if h <= 2 * edge or w <= 2 * edge:
         return ()
     cell = _CELL_PX

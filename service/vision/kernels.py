@@ -2002,7 +2002,8 @@ def _dilated(own: NDArray[np.bool_], radius: int) -> NDArray[np.bool_]:
 
 @numba.njit(cache=True, nogil=True)
 def upright_top_hat(image: NDArray[np.uint8], x: int, y: int, side: int, bright: bool) -> int:
-    """The top-hat of ``image`` by a vertical line ``side`` (odd) long at (x, y): the dark one
+    """The top-hat of ``image`` by a vertical line ``side`` long (odd: a centred line) at
+    (x, y), a pixel of the image (unchecked: the caller's spot pixels are): the dark one
     (closing - image) or the ``bright`` one (image - opening), the pixels beyond the image
     ignored, as ``cv2.morphologyEx``'s MORPH_BLACKHAT and MORPH_TOPHAT give it there."""
     h = image.shape[0]

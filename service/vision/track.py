@@ -164,7 +164,7 @@ def _public(t: _TrackState, fps: float) -> Track:
 
 def _forward(ego: F64 | None) -> Mat:
     """previous -> current frame points (the inverse of the ego-motion's matrix), remembered
-    for the last few matrices: a frame's is wanted for the tracks' predictions, twice, and for
+    for the last few matrices: a frame's is wanted for the tracks' predictions and for
     carrying the tracks and their anchors into the frame, and each conversion costs more in
     numpy's calls than in arithmetic."""
     if ego is None:

@@ -141,7 +141,7 @@ def test_diamond_lets_a_winning_candidate_skip_the_first_move() -> None:
 def test_fetch_is_bilinear_with_the_edge_replicated() -> None:
     """A sub-pixel fetch is the bilinear interpolation of the previous image, its edge
     replicated beyond its border (a plain reference, point by point): a whole block's tile
-    with its rim (10 x 10: the code compiled with that size) and another size alike."""
+    (8 x 8: the code compiled with that size) and other sizes alike."""
     prev = _image(40, 50, seed=7).astype(np.float64)
     h, w = prev.shape
 
@@ -155,7 +155,7 @@ def test_fetch_is_bilinear_with_the_edge_replicated() -> None:
         return float((1 - ay) * top + ay * bottom)
 
     for (th, tw), (x, y) in itertools.product(
-        ((10, 10), (6, 9)), ((10.3, 7.6), (-3.25, 12.5), (44.9, 35.2))
+        ((8, 8), (10, 10), (6, 9)), ((10.3, 7.6), (-3.25, 12.5), (44.9, 35.2))
     ):
         tile = np.full((10, 10), -1.0, np.float32)
         kernels._fetch(tile, prev.astype(np.float32), x, y, th, tw)
