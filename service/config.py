@@ -97,6 +97,10 @@ class DetectConfig(_Section):
     prior_mu: float = Field(0.1, ge=0.0)  # px/frame: mu and sigma before any statistics
     prior_sigma: float = Field(0.1, ge=0.0)
     min_speed_px_per_frame: float = Field(0.8, ge=0.0)  # floor under T_V
+    # Where lower, the floor from the frame's own residual tail (0: off): this many times the
+    # 99th percentile of its trusted blocks' tested speeds, not below the next key.
+    tail_floor_ratio: float = Field(0.0, ge=0.0)
+    tail_floor_min_px_per_frame: float = Field(0.4, ge=0.0)
     min_weight: float = Field(0.1, ge=0.0, le=1.0)  # blocks below this weight never detect
     full_weight: float = Field(0.4, gt=0.0, le=1.0)  # block weight whose speed counts in full
     # Residual along a block's edge counts sqrt(lambda_min / lambda_max) of its structure tensor,

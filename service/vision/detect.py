@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from service.config import DetectConfig
 from service.messages import Detection, EgoMotion, FlowField
 from service.vision import kernels
-from service.vision.numeric import median
+from service.vision.numeric import median, percentile
 
 F32 = NDArray[np.float32]
 _MIN_COVERAGE = 0.9  # of a block's source pixels inside the previous frame, by the ego-motion
@@ -47,6 +47,7 @@ _CENTRE_FLOOR = 0.5  # of the threshold: blocks below it do not pull an object's
 # Without a valid ego-motion: a patch of trusted blocks moves against the median residual of the
 # trusted blocks outside it, if there are at least this many.
 _REST_MIN_BLOCKS = 8
+_TAIL_MIN_BLOCKS = 64  # trusted blocks the frame's own residual tail is taken from, at least
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,6 +170,20 @@ def _focus_mask(focus: Sequence[Focus], gx: F32, gy: F32) -> NDArray[np.bool_]:
     return mask
 
 
+def _floor(sample: F32, cfg: DetectConfig) -> float:
+    """The floor under T_V: ``min_speed_px_per_frame``; with ``tail_floor_ratio``, lower where
+    the frame's own tail is (that many times the 99th percentile of its trusted blocks' tested
+    speeds, ``sample``, where there are ``_TAIL_MIN_BLOCKS``), not below
+    ``tail_floor_min_px_per_frame``. A fixed floor must clear the worst frames' tails (the sky's
+    wisps, a shaky horizon); over clean textured ground it hides slow objects whose residual
+    stands well above the background's."""
+    floor = cfg.min_speed_px_per_frame
+    if cfg.tail_floor_ratio <= 0 or sample.size < _TAIL_MIN_BLOCKS:
+        return floor
+    tail = cfg.tail_floor_ratio * percentile(np.ascontiguousarray(sample, np.float32), 99.0)
+    return max(cfg.tail_floor_min_px_per_frame, min(floor, tail))
+
+
 def _update_stats(sample: F32, cfg: DetectConfig, state: DetectorState) -> DetectorState:
     """Blend this frame's median and MAD into the moving averages, by how much it can tell."""
     n = sample.size
@@ -222,9 +237,10 @@ def detect(
         tested = kernels.aperture_speed(
             res.u, res.v, c(tensor, np.float32), cfg.aperture_floor, c(scale, np.float32)
         )
-    state = _update_stats(tested[trusted & ~near], cfg, state)
+    sample = tested[trusted & ~near]
+    state = _update_stats(sample, cfg, state)
     mu, sigma = (state.mu, state.sigma) if state.frames else (cfg.prior_mu, cfg.prior_sigma)
-    threshold = max(abs(mu) + cfg.k_sigma * sigma, cfg.min_speed_px_per_frame)
+    threshold = max(abs(mu) + cfg.k_sigma * sigma, _floor(sample, cfg))
     local = np.full(weight.shape, threshold, np.float32)
     # The outermost blocks match worst (content entering, the prefilter's and the pyramid's
     # replicated borders): they must clear a higher bar.

@@ -359,3 +359,31 @@ def test_presence_needs_a_miss_a_large_change_and_the_option_on() -> None:
     ):
         assert present_at_tracks(field, res, change, off, focus=focus, objects=()) == ()
     assert present_at_tracks(field, res, change, cfg, focus=focus, objects=())
+
+
+def test_the_floor_from_the_frames_own_tail_finds_a_slow_object_on_a_clean_frame() -> None:
+    """A 2 x 2 block object at 0.65 px/frame on a clean background (0.1 px of noise): the fixed
+    floor (0.8) hides it; the floor from the frame's own tail (2 x its 99th percentile, about
+    0.3 px, not below 0.4) lets it through. Off by default, and never above the fixed floor."""
+    u, v, w = _still()
+    u[10:12, 20:22] = 0.65
+    v[10:12, 20:22] = 0.0
+    fixed = DetectConfig()
+    assert fixed.tail_floor_ratio == 0.0
+    objects, threshold, _, _ = detect(_field(u, v, w), _identity(), fixed, _warm(fixed))
+    assert objects == ()
+    assert threshold == fixed.min_speed_px_per_frame
+    tail = DetectConfig(tail_floor_ratio=2.0, tail_floor_min_px_per_frame=0.4)
+    objects, threshold, _, _ = detect(_field(u, v, w), _identity(), tail, _warm(tail))
+    assert 0.4 <= threshold < 0.65
+    assert [o.bbox_px for o in objects] == [(320, 160, 32, 32)]
+    # A noisy frame's tail (2 x about 1.8 px) lies above the fixed floor, which stands (the
+    # statistics, warmed on the clean scene, stay below it for one frame).
+    noisy_u, noisy_v = (a * 6.0 for a in _still()[:2])
+    _, threshold, _, _ = detect(_field(noisy_u, noisy_v, w), _identity(), tail, _warm(tail))
+    assert threshold == tail.min_speed_px_per_frame
+    # Too few trusted blocks to tell a tail: the fixed floor.
+    few = np.zeros_like(w)
+    few[:5, :5] = 0.8
+    _, threshold, _, _ = detect(_field(u, v, few), _identity(), tail, _warm(tail))
+    assert threshold == tail.min_speed_px_per_frame
