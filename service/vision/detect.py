@@ -174,14 +174,14 @@ def _floor(sample: F32, cfg: DetectConfig) -> float:
     """The floor under T_V: ``min_speed_px_per_frame``; with ``tail_floor_ratio``, lower where
     the frame's own tail is (that many times the 99th percentile of its trusted blocks' tested
     speeds, ``sample``, where there are ``_TAIL_MIN_BLOCKS``), not below
-    ``tail_floor_min_px_per_frame``. A fixed floor must clear the worst frames' tails (the sky's
-    wisps, a shaky horizon); over clean textured ground it hides slow objects whose residual
-    stands well above the background's."""
+    ``tail_floor_min_px_per_frame`` and never above the fixed floor. A fixed floor must clear
+    the worst frames' tails (the sky's wisps, a shaky horizon); over clean textured ground it
+    hides slow objects whose residual stands well above the background's."""
     floor = cfg.min_speed_px_per_frame
     if cfg.tail_floor_ratio <= 0 or sample.size < _TAIL_MIN_BLOCKS:
         return floor
     tail = cfg.tail_floor_ratio * percentile(np.ascontiguousarray(sample, np.float32), 99.0)
-    return max(cfg.tail_floor_min_px_per_frame, min(floor, tail))
+    return min(floor, max(cfg.tail_floor_min_px_per_frame, tail))
 
 
 def _update_stats(sample: F32, cfg: DetectConfig, state: DetectorState) -> DetectorState:

@@ -382,6 +382,10 @@ def test_the_floor_from_the_frames_own_tail_finds_a_slow_object_on_a_clean_frame
     noisy_u, noisy_v = (a * 6.0 for a in _still()[:2])
     _, threshold, _, _ = detect(_field(noisy_u, noisy_v, w), _identity(), tail, _warm(tail))
     assert threshold == tail.min_speed_px_per_frame
+    # A minimum set above the fixed floor does not raise it.
+    high = DetectConfig(tail_floor_ratio=2.0, tail_floor_min_px_per_frame=1.0)
+    _, threshold, _, _ = detect(_field(u, v, w), _identity(), high, _warm(high))
+    assert threshold == high.min_speed_px_per_frame
     # Too few trusted blocks to tell a tail: the fixed floor.
     few = np.zeros_like(w)
     few[:5, :5] = 0.8
